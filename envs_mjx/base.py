@@ -90,6 +90,11 @@ class SafeEnv(Env, abc.ABC):
         return int(self.s_star.shape[0])
 
     @property
+    def episode_length(self) -> int:
+        """Steps per episode (every params dataclass has an ``episode_length`` field)."""
+        return int(self.params.episode_length)
+
+    @property
     def backend(self) -> str:
         return "jax"
 
