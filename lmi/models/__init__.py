@@ -14,7 +14,7 @@ def model_names() -> list[str]:
 
 
 def load_model(task: str) -> LinearModel:
-    """The linear model of ``task``; an unknown task raises a ``ValueError`` listing the known ones."""
+    """The linear model of ``task``; an unknown task raises a ``ValueError`` naming the known."""
     known = model_names()
     if task not in known:
         raise ValueError(f"unknown task {task!r}; known tasks: {', '.join(known)}")

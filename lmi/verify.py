@@ -1,0 +1,143 @@
+"""Independent float64 numpy check of an envelope (no cvxpy): the solver's word is not trusted."""
+
+from __future__ import annotations
+
+import numpy as np
+
+from lmi.envelope import Envelope, row_label, symmetric_inverse
+from lmi.model import LinearModel
+
+
+class VerificationError(ValueError):
+    """An envelope fails a check; the message names the check, the row and the value."""
+
+
+def _generalized_max_eig(M: np.ndarray, P: np.ndarray) -> float:
+    """Largest ``lam`` with ``M v = lam P v`` (M symmetric, P SPD), i.e. ``max v'Mv / v'Pv``."""
+    L = np.linalg.cholesky(P)
+    Li = np.linalg.inv(L)
+    S = Li @ M @ Li.T
+    return float(np.linalg.eigvalsh(0.5 * (S + S.T)).max())
+
+
+def _system(envelope: Envelope, model: LinearModel | None) -> tuple[np.ndarray, np.ndarray]:
+    if model is not None:
+        return np.asarray(model.A, np.float64), np.asarray(model.B, np.float64)
+    if envelope.A is not None and envelope.B is not None:
+        return envelope.A, envelope.B
+    from lmi.models import load_model
+
+    model = load_model(envelope.task)
+    return np.asarray(model.A, np.float64), np.asarray(model.B, np.float64)
+
+
+def verify(envelope: Envelope, model: LinearModel | None = None, tol: float = 1e-6) -> dict:
+    """Check the envelope; return its margins or raise :class:`VerificationError`.
+
+    Uses ``model.A`` (n, n) / ``model.B`` (n, m) when given, else the envelope's own ``A``/``B``,
+    else the task's current model. Checks, with ``Q = P^-1`` and ``A_cl = A + B K``:
+
+    * ``P`` symmetric, ``min eig P > 0``;
+    * continuous: ``max eig(A_cl' P + P A_cl) < 0`` and ``dV/dt <= -2 decay_rate V``;
+      discrete: ``max eig(A_cl' P A_cl - (1 - decay_rate) P) < 0``;
+    * every state row, normalised to rhs ``shrink * rhs_k``: ``a_k' Q a_k <= 1 + tol``;
+    * every action row, normalised to rhs 1: ``b_j' K Q K' b_j <= 1 + tol``.
+
+    The returned dict holds floats/lists only (JSON-able); ``lyapunov_rate`` is
+    ``max dV/dt / V`` (continuous) or ``max V(e+) / V(e)`` (discrete) over ``e != 0``.
+    """
+    P = np.asarray(envelope.P, np.float64)
+    K = np.asarray(envelope.K, np.float64)
+    A, B = _system(envelope, model)
+    asym = float(np.max(np.abs(P - P.T)))
+    if asym > 1e-9 * max(1.0, float(np.max(np.abs(P)))):
+        raise VerificationError(f"P symmetric: max |P - P'| = {asym:.3g}")
+    P = 0.5 * (P + P.T)
+    p_eigs = np.linalg.eigvalsh(P)
+    if not p_eigs.min() > 0:
+        raise VerificationError(f"P positive definite: min eigenvalue {p_eigs.min():.6g} <= 0")
+    Q = symmetric_inverse(P)
+    A_cl = A + B @ K
+    alpha = float(envelope.decay_rate)
+    if envelope.time == "continuous":
+        M = A_cl.T @ P + P @ A_cl
+        lyap_max = float(np.linalg.eigvalsh(0.5 * (M + M.T)).max())
+        rate = _generalized_max_eig(M, P)
+        if not lyap_max < 0:
+            raise VerificationError(
+                f"Lyapunov derivative: max eig(A_cl'P + P A_cl) = {lyap_max:.6g} is not < 0"
+            )
+        if alpha > 0 and rate > -2 * alpha + tol * max(1.0, 2 * alpha):
+            raise VerificationError(
+                f"decay rate: max (dV/dt)/V = {rate:.6g} > -2*decay_rate = {-2 * alpha:.6g}"
+            )
+    elif envelope.time == "discrete":
+        M = A_cl.T @ P @ A_cl - (1 - alpha) * P
+        lyap_max = float(np.linalg.eigvalsh(0.5 * (M + M.T)).max())
+        rate = _generalized_max_eig(A_cl.T @ P @ A_cl, P)
+        if not lyap_max < 0:
+            raise VerificationError(
+                f"Lyapunov decrease: max eig(A_cl'P A_cl - (1 - {alpha:g}) P) = {lyap_max:.6g} "
+                "is not < 0"
+            )
+    else:
+        raise VerificationError(f"unknown time {envelope.time!r}")
+
+    state_vals = []
+    for k, (row, rhs) in enumerate(zip(envelope.state_rows, envelope.state_rhs, strict=True)):
+        a = row / (envelope.shrink * rhs)
+        val = float(a @ Q @ a)
+        state_vals.append(val)
+        if not val <= 1 + tol:
+            label = row_label(row, rhs, envelope.state_names)
+            raise VerificationError(
+                f"state row {k} ({label}, shrunk by {envelope.shrink:g}): "
+                f"a'Qa = {val:.6g} > 1 + {tol:g}"
+            )
+    action_vals = []
+    KQK = K @ Q @ K.T
+    for j, (row, rhs) in enumerate(zip(envelope.action_rows, envelope.action_rhs, strict=True)):
+        b = row / rhs
+        val = float(b @ KQK @ b)
+        action_vals.append(val)
+        if not val <= 1 + tol:
+            label = row_label(row, rhs, envelope.action_names)
+            raise VerificationError(f"action row {j} ({label}): b'KQK'b = {val:.6g} > 1 + {tol:g}")
+    return {
+        "tol": tol,
+        "p_min_eig": float(p_eigs.min()),
+        "p_max_eig": float(p_eigs.max()),
+        "lyapunov_max_eig": lyap_max,
+        "lyapunov_rate": rate,
+        "state_rows_max": max(state_vals, default=0.0),
+        "action_rows_max": max(action_vals, default=0.0),
+        "state_rows": state_vals,
+        "action_rows": action_vals,
+    }
+
+
+def check_matches(envelope: Envelope, model: LinearModel, rtol: float = 1e-9) -> None:
+    """Raise :class:`VerificationError` if the artifact was solved for different model data.
+
+    Compares ``s_star``, ``a_star``, the constraint rows/rhs, ``A``/``B`` (when stored), ``dt``,
+    ``time``, ``shrink`` and ``decay_rate``.
+    """
+    stale = f"; the artifact is stale: re-run `python -m lmi solve {envelope.task}`"
+    names = ["s_star", "a_star", "state_rows", "state_rhs", "action_rows", "action_rhs"]
+    names += [k for k in ("A", "B") if getattr(envelope, k) is not None]
+    for name in names:
+        got = np.asarray(getattr(envelope, name), np.float64)
+        want = np.asarray(getattr(model, name), np.float64)
+        if got.shape != want.shape:
+            raise VerificationError(
+                f"{name}: artifact shape {got.shape} != model shape {want.shape}{stale}"
+            )
+        if not np.allclose(got, want, rtol=rtol, atol=rtol):
+            diff = float(np.max(np.abs(got - want)))
+            raise VerificationError(f"{name}: artifact differs from the model by {diff:.3g}{stale}")
+    for name in ("dt", "shrink", "decay_rate"):
+        got, want = float(getattr(envelope, name)), float(getattr(model, name))
+        if not np.isclose(got, want, rtol=rtol, atol=0.0):
+            raise VerificationError(f"{name}: artifact {got:g} != model {want:g}{stale}")
+    if envelope.time != model.time:
+        raise VerificationError(f"time: artifact {envelope.time!r} != model {model.time!r}{stale}")
