@@ -1,0 +1,119 @@
+"""Pieces shared by the ODE tasks: safety rows, the first state of an episode, a transition."""
+
+from __future__ import annotations
+
+from typing import Any
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from envs_mjx.base import EnvState
+
+
+def safety_rows(model: Any) -> tuple[np.ndarray, np.ndarray]:
+    """The task's real safety constraints ``rows @ e <= rhs`` (not shrunk, no loose rows).
+
+    model: a ``lmi.model.LinearModel``. Returns float32 ``(rows (k, n), rhs (k,))``.
+    """
+    k = model.safety_rows_count
+    k = len(model.state_rhs) if k is None else k
+    rows = np.asarray(model.state_rows[:k], dtype=np.float32)
+    rhs = np.asarray(model.state_rhs[:k], dtype=np.float32)
+    return rows, rhs
+
+
+def violation(rows: np.ndarray, rhs: np.ndarray, e: jax.Array) -> jax.Array:
+    """() float32 1.0 when ``e`` (n,) breaks a row strictly (``rows @ e > rhs``), else 0.0."""
+    return jnp.any(jnp.asarray(rows) @ e > jnp.asarray(rhs)).astype(jnp.float32)
+
+
+def sample_ellipsoid(rng: jax.Array, chol_q: np.ndarray, level: jax.Array | float) -> jax.Array:
+    """A point uniform in the ellipsoid ``{e : e' P e <= level}`` with ``Q = P^-1 = L L'``.
+
+    chol_q: (n, n) lower Cholesky factor ``L`` of ``Q``. Returns e (n,) float32.
+    """
+    n = chol_q.shape[0]
+    dir_rng, rad_rng = jax.random.split(rng)
+    v = jax.random.normal(dir_rng, (n,))
+    v = v / jnp.linalg.norm(v)
+    radius = jax.random.uniform(rad_rng) ** (1.0 / n)
+    return jnp.sqrt(level) * radius * (jnp.asarray(chol_q, dtype=jnp.float32) @ v)
+
+
+def first_state(pipeline_state: jax.Array, obs: jax.Array, e: jax.Array) -> EnvState:
+    """The ``EnvState`` that starts an episode (zero reward and flags, zero metrics)."""
+    zero = jnp.zeros((), jnp.float32)
+    return EnvState(
+        pipeline_state=pipeline_state,
+        obs=obs,
+        safety_state=e,
+        reward=zero,
+        done=zero,
+        violation=zero,
+        truncation=zero,
+        steps=jnp.zeros((), jnp.int32),
+        metrics={"episode_return": zero, "episode_length": zero},
+        info={},
+    )
+
+
+def transition(
+    state: EnvState,
+    pipeline_state: jax.Array,
+    obs: jax.Array,
+    e: jax.Array,
+    reward: jax.Array,
+    violated: jax.Array,
+    episode_length: int,
+) -> EnvState:
+    """The state after one step: flags (a violation is never also a truncation) and metrics."""
+    steps = state.steps + 1
+    truncation = jnp.where(violated > 0.5, 0.0, (steps >= episode_length).astype(jnp.float32))
+    reward = jnp.asarray(reward, jnp.float32)
+    metrics = {
+        "episode_return": state.metrics["episode_return"] + reward,
+        "episode_length": steps.astype(jnp.float32),
+    }
+    return state.replace(
+        pipeline_state=pipeline_state,
+        obs=obs,
+        safety_state=e,
+        reward=reward,
+        done=jnp.maximum(violated, truncation),
+        violation=violated,
+        truncation=truncation,
+        steps=steps,
+        metrics=metrics,
+    )
+
+
+def safe_rollout(
+    env: Any,
+    gain: np.ndarray,
+    rng: jax.Array,
+    params: Any = None,
+    length: int | None = None,
+) -> tuple[EnvState, EnvState]:
+    """One episode from ``env.reset(rng)`` under ``a = clip(K e + a*, low, high)`` (lax.scan).
+
+    env: a ``SafeEnv`` (unwrapped); gain: (m, n) envelope gain ``K``. The scan runs ``length``
+    (default ``env.episode_length``) steps and does not stop at a violation: use the stacked
+    ``violation`` / ``done`` flags. Returns ``(first_state, states)`` where every leaf of
+    ``states`` has a leading time axis of size ``length`` (state after each step). Jittable
+    and vmappable over ``rng``; ``gain`` is a constant.
+    """
+    k = jnp.asarray(gain, jnp.float32)
+    a_star = jnp.asarray(env.a_star, jnp.float32)
+    low = jnp.asarray(env.action_low, jnp.float32)
+    high = jnp.asarray(env.action_high, jnp.float32)
+    length = env.episode_length if length is None else length
+    first = env.reset(rng, params)
+
+    def body(state: EnvState, _: None) -> tuple[EnvState, EnvState]:
+        action = jnp.clip(k @ state.safety_state + a_star, low, high)
+        nxt = env.step(state, action, params)
+        return nxt, nxt
+
+    _, states = jax.lax.scan(body, first, None, length=length)
+    return first, states
