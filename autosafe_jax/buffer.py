@@ -1,0 +1,61 @@
+"""A pure functional ring replay buffer (one per seed; vmap adds the seed axis).
+
+Shape follows flashbax: ``init(example, capacity) -> BufferState``, ``add``, ``sample`` (explicit
+key), ``can_sample``. No Python-side counters: position and size live in the state.
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import jax
+import jax.numpy as jnp
+from flax import struct
+
+
+@struct.dataclass
+class BufferState:
+    """Ring storage: every leaf of ``data`` has a leading axis of length ``capacity``.
+
+    position: () int32 slot the next item goes to; size: () int32 number of valid items.
+    """
+
+    data: Any
+    position: jax.Array
+    size: jax.Array
+
+    @property
+    def capacity(self) -> int:
+        return int(jax.tree.leaves(self.data)[0].shape[0])
+
+
+def init(example: Any, capacity: int) -> BufferState:
+    """Empty buffer for items shaped like ``example`` (a pytree of arrays)."""
+    if capacity < 1:
+        raise ValueError(f"buffer capacity must be >= 1, got {capacity}")
+    data = jax.tree.map(
+        lambda x: jnp.zeros((capacity, *jnp.shape(x)), jnp.asarray(x).dtype), example
+    )
+    return BufferState(data=data, position=jnp.int32(0), size=jnp.int32(0))
+
+
+def add(state: BufferState, item: Any) -> BufferState:
+    """Write one item (same structure as the example) at ``position``, overwriting the oldest."""
+    capacity = state.capacity
+    data = jax.tree.map(lambda buf, x: buf.at[state.position].set(x), state.data, item)
+    return BufferState(
+        data=data,
+        position=(state.position + 1) % capacity,
+        size=jnp.minimum(state.size + 1, capacity),
+    )
+
+
+def sample(state: BufferState, key: jax.Array, batch_size: int) -> Any:
+    """Uniformly sample ``batch_size`` stored items (with replacement). Needs ``size >= 1``."""
+    idx = jax.random.randint(key, (batch_size,), 0, jnp.maximum(state.size, 1))
+    return jax.tree.map(lambda buf: buf[idx], state.data)
+
+
+def can_sample(state: BufferState, batch_size: int) -> jax.Array:
+    """() bool: at least ``batch_size`` items are stored."""
+    return state.size >= batch_size

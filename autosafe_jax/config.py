@@ -1,0 +1,123 @@
+"""Training configuration: the paper's SAC defaults (Table 1) and per-task settings (Table 2)."""
+
+from __future__ import annotations
+
+import dataclasses
+from typing import Any
+
+
+@dataclasses.dataclass(frozen=True)
+class TrainConfig:
+    """Everything that determines a training run (a run directory stores it as JSON).
+
+    Shapes and sizes (hidden, batch_size, buffer_size, chunk_steps, ...) are static: changing
+    them recompiles. Every field is documented here; defaults are the paper's (Tables 1-2).
+    """
+
+    task: str = "cartpole"  # envs_mjx task name
+    method: str = "autosafe"  # autosafe_jax.methods name
+    seeds: int = 5  # independent seeds trained together (vmapped)
+    seed: int = 0  # base seed: seed i uses PRNGKey(seed + i)
+    total_steps: int = 200_000  # env steps per seed (Table 2)
+    buffer_size: int = 200_000  # replay capacity per seed (Table 2)
+    episode_length: int = 500  # steps per episode (Table 2; passed to the env)
+    gamma: float = 0.99  # discount (Table 1)
+    actor_lr: float = 3e-4  # Adam (Table 1)
+    critic_lr: float = 3e-4  # Adam (Table 1)
+    tau: float = 0.005  # Polyak target smoothing (Table 1)
+    hidden: tuple[int, ...] = (256, 256)  # MLP widths, ReLU (Table 1)
+    batch_size: int = 128  # (Table 1)
+    alpha: float = 0.1  # entropy coefficient, fixed per task (Table 2)
+    autotune_alpha: bool = False  # learn alpha towards target_entropy instead
+    alpha_lr: float = 3e-4  # Adam step for log(alpha) when autotuned
+    target_entropy: float | None = None  # default: -action_size
+    # Updates start after this many env steps; meanwhile a_theta is drawn uniformly in the
+    # action box and still composed by the method, so AutoSafe stays safe while warming up.
+    warmup_steps: int = 1_000
+    eval_every: int = 10_000  # env steps between deterministic evaluations (Table 1)
+    eval_episodes: int = 5  # episodes per evaluation, run in parallel
+    chunk_steps: int = 10_000  # env steps per jitted chunk (a chunk ends with an evaluation)
+    t_min: float = 1.0  # ERA temperature range (App. D.1.2)
+    t_max: float = 25.0
+    min_keep: float = 1e-3  # floor on 1 - lam in the blended log-density
+    env_overrides: tuple[tuple[str, Any], ...] = ()  # extra envs_mjx.make overrides
+
+    def __post_init__(self) -> None:
+        positive = ("seeds", "total_steps", "buffer_size", "batch_size", "chunk_steps")
+        for name in positive:
+            if getattr(self, name) < 1:
+                raise ValueError(f"{name} must be >= 1, got {getattr(self, name)}")
+        if self.eval_every != self.chunk_steps:
+            raise ValueError(
+                f"eval_every ({self.eval_every}) must equal chunk_steps ({self.chunk_steps}): "
+                "each jitted chunk ends with one evaluation"
+            )
+        if self.total_steps % self.chunk_steps:
+            raise ValueError(
+                f"total_steps ({self.total_steps}) must be a multiple of chunk_steps "
+                f"({self.chunk_steps})"
+            )
+        if not 0.0 < self.gamma <= 1.0:
+            raise ValueError(f"gamma must be in (0, 1], got {self.gamma}")
+        if not 0.0 < self.tau <= 1.0:
+            raise ValueError(f"tau must be in (0, 1], got {self.tau}")
+        if not 0.0 < self.t_min < self.t_max:
+            raise ValueError(f"need 0 < t_min < t_max, got {self.t_min}, {self.t_max}")
+
+    @property
+    def num_chunks(self) -> int:
+        """Number of jitted chunks in the run."""
+        return self.total_steps // self.chunk_steps
+
+    def to_dict(self) -> dict[str, Any]:
+        """JSON-able dict (tuples become lists)."""
+        d = dataclasses.asdict(self)
+        d["hidden"] = list(self.hidden)
+        d["env_overrides"] = [list(kv) for kv in self.env_overrides]
+        return d
+
+    @classmethod
+    def from_dict(cls, d: dict[str, Any]) -> TrainConfig:
+        """Inverse of ``to_dict``; unknown keys are an error naming them."""
+        known = {f.name for f in dataclasses.fields(cls)}
+        unknown = sorted(set(d) - known)
+        if unknown:
+            raise ValueError(f"unknown config field(s) {unknown}; valid: {sorted(known)}")
+        d = dict(d)
+        if "hidden" in d:
+            d["hidden"] = tuple(d["hidden"])
+        if "env_overrides" in d:
+            d["env_overrides"] = tuple(tuple(kv) for kv in d["env_overrides"])
+        return cls(**d)
+
+    def differences(self, other: TrainConfig) -> list[str]:
+        """Names of the fields whose values differ between ``self`` and ``other``."""
+        a, b = self.to_dict(), other.to_dict()
+        return [k for k in a if a[k] != b[k]]
+
+
+# Table 2 of the paper (replay size, entropy coefficient, steps, episode length).
+TASK_DEFAULTS: dict[str, dict[str, Any]] = {
+    "cartpole": dict(buffer_size=200_000, alpha=0.1, total_steps=200_000, episode_length=500),
+    "glucose": dict(buffer_size=100_000, alpha=0.2, total_steps=100_000, episode_length=200),
+    "quadrotor": dict(
+        buffer_size=1_000_000, alpha=0.005, total_steps=1_000_000, episode_length=1000
+    ),
+    "quadruped": dict(buffer_size=5_000_000, alpha=0.005, total_steps=500_000, episode_length=3000),
+}
+
+
+def paper_config(task: str, method: str = "autosafe", **overrides: Any) -> TrainConfig:
+    """The paper's configuration for ``task`` and ``method``, with ``overrides`` applied.
+
+    Unknown tasks or override names raise a ``ValueError`` listing the valid ones.
+    """
+    if task not in TASK_DEFAULTS:
+        raise ValueError(f"unknown task {task!r}; known tasks: {', '.join(TASK_DEFAULTS)}")
+    known = {f.name for f in dataclasses.fields(TrainConfig)}
+    unknown = sorted(set(overrides) - known)
+    if unknown:
+        raise ValueError(f"unknown config field(s) {unknown}; valid: {sorted(known)}")
+    values: dict[str, Any] = dict(TASK_DEFAULTS[task], task=task, method=method)
+    values.update(overrides)
+    return TrainConfig(**values)

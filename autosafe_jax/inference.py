@@ -1,0 +1,113 @@
+"""The trained policy as a pure function, importable without the trainer.
+
+    from autosafe_jax import load_policy
+    policy = load_policy("runs/cartpole/autosafe")          # bound to seed 0's weights
+    action, extras = policy(obs, safety_state, key, True)   # extras: lam, T, risk, a_theta, a_safe
+
+``make_policy(config)`` gives the unbound ``policy(params, obs, safety_state, key,
+deterministic) -> (action, extras)`` for any method's config.
+"""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+from typing import Any
+
+import jax
+import jax.numpy as jnp
+import orbax.checkpoint as ocp
+
+from autosafe_jax.config import TrainConfig
+from autosafe_jax.methods import get_method
+from autosafe_jax.networks import Actor
+from autosafe_jax.policy import PolicyFn, make_constants, squashed_gaussian
+
+
+def make_policy(config: TrainConfig) -> tuple[PolicyFn, Any, Any]:
+    """The method's pure policy for ``config`` and the (env, constants) it closes over.
+
+    ``policy(params, obs (..., d), safety_state (..., n), key, deterministic)`` returns
+    ``(action (..., m), extras)`` with ``extras`` = lam, T, risk, a_theta, a_safe (+ intervened).
+    """
+    from autosafe_jax.train import make_env
+    from lmi.envelope import load_envelope
+
+    env = make_env(config)
+    envelope = load_envelope(config.task)
+    constants = make_constants(
+        envelope, env.action_low, env.action_high, config.t_min, config.t_max, config.min_keep
+    )
+    actor = Actor(hidden=config.hidden, action_size=int(env.action_size))
+    method = get_method(config.method)
+
+    def policy(
+        params: Any,
+        obs: jax.Array,
+        safety_state: jax.Array,
+        key: jax.Array,
+        deterministic: bool | jax.Array = True,
+    ) -> tuple[jax.Array, dict[str, jax.Array]]:
+        mean, log_std, temp_head = actor.apply(params, obs)
+        a_theta, log_prob = squashed_gaussian(
+            mean, log_std, key, constants.low, constants.high, deterministic
+        )
+        action, _, extras = method.act(a_theta, log_prob, safety_state, temp_head, constants)
+        return action, extras
+
+    return policy, env, constants
+
+
+class LoadedPolicy:
+    """A trained policy bound to its weights: ``policy(obs, safety_state, key, deterministic)``.
+
+    Attributes: ``config`` (TrainConfig), ``env`` (the task, for rollouts), ``params`` (the
+    actor's weights), ``fn`` (the unbound pure policy).
+    """
+
+    def __init__(self, fn: PolicyFn, params: Any, config: TrainConfig, env: Any) -> None:
+        self.fn, self.params, self.config, self.env = fn, params, config, env
+        self._jitted = jax.jit(fn, static_argnums=4)
+
+    def __call__(
+        self, obs: jax.Array, safety_state: jax.Array, key: jax.Array, deterministic: bool = True
+    ) -> tuple[jax.Array, dict[str, jax.Array]]:
+        return self._jitted(self.params, obs, safety_state, key, bool(deterministic))
+
+
+def load_policy(run_dir: str | Path, seed_index: int = 0) -> LoadedPolicy:
+    """Load the latest checkpointed policy of ``run_dir`` for seed ``seed_index``.
+
+    Errors name the problem: no run there, no checkpoint yet, a seed index out of range, or a
+    checkpoint whose shapes do not match the run's config.
+    """
+    run_dir = Path(run_dir)
+    config_path = run_dir / "config.json"
+    if not config_path.exists():
+        raise FileNotFoundError(f"{run_dir} is not a run directory (no config.json)")
+    config = TrainConfig.from_dict(json.loads(config_path.read_text()))
+    if not 0 <= seed_index < config.seeds:
+        raise ValueError(f"seed_index {seed_index} out of range: the run has {config.seeds} seeds")
+    fn, env, _ = make_policy(config)
+    manager = ocp.CheckpointManager((run_dir / "checkpoints").absolute())
+    step = manager.latest_step()
+    if step is None:
+        raise FileNotFoundError(f"{run_dir} has no checkpoint yet")
+    actor = Actor(hidden=config.hidden, action_size=int(env.action_size))
+    one = jax.eval_shape(actor.init, jax.random.PRNGKey(0), jnp.zeros(env.observation_size))
+    # The checkpoint stores every (padded) seed; read the leading size from its metadata.
+    meta = manager.item_metadata(step)["policy"]
+    padded = jax.tree.leaves(meta)[0].shape[0]
+    abstract = jax.tree.map(lambda s: jax.ShapeDtypeStruct((padded, *s.shape), s.dtype), one)
+    try:
+        restored = manager.restore(
+            step, args=ocp.args.Composite(policy=ocp.args.StandardRestore(abstract))
+        )
+    except (ValueError, KeyError) as err:
+        raise ValueError(
+            f"checkpoint {step} in {run_dir} does not match its config: {err}"
+        ) from err
+    finally:
+        manager.close()
+    params = jax.tree.map(lambda x: x[seed_index], restored["policy"])
+    return LoadedPolicy(fn, params, config, env)

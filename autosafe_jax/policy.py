@@ -1,0 +1,118 @@
+"""The stochastic policy pieces shared by every method, and the AutoSafe blend.
+
+``SafetyConstants`` are the envelope matrices and action limits frozen in as constants.
+``squashed_gaussian`` draws the learned action ``a_theta``; a method (``autosafe_jax.methods``)
+turns it, the envelope state ``e`` and the temperature head into the executed action and its
+log-density. ``make_policy`` binds a method and an actor into the notebook-facing pure function
+``policy(params, obs, safety_state, key, deterministic) -> (action, extras)``.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from typing import Any, NamedTuple
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from autosafe_jax import safety
+
+LOG_2PI = float(np.log(2.0 * np.pi))
+
+
+class SafetyConstants(NamedTuple):
+    """Envelope and limits as float32 arrays (closed over by jitted code).
+
+    P: (n, n), K: (m, n), a_star: (m,), low/high: (m,) action limits,
+    t_min/t_max: ERA temperature range, min_keep: floor on ``1 - lam`` in the log-density.
+    """
+
+    P: jax.Array
+    K: jax.Array
+    a_star: jax.Array
+    low: jax.Array
+    high: jax.Array
+    t_min: float
+    t_max: float
+    min_keep: float
+
+
+def make_constants(
+    envelope: Any,
+    low: np.ndarray,
+    high: np.ndarray,
+    t_min: float = 1.0,
+    t_max: float = 25.0,
+    min_keep: float = 1e-3,
+) -> SafetyConstants:
+    """Freeze an ``lmi.Envelope`` and the env's action limits into ``SafetyConstants``."""
+    f32 = lambda x: jnp.asarray(np.asarray(x, dtype=np.float64), dtype=jnp.float32)  # noqa: E731
+    return SafetyConstants(
+        P=f32(envelope.P),
+        K=f32(envelope.K),
+        a_star=f32(envelope.a_star),
+        low=f32(low),
+        high=f32(high),
+        t_min=float(t_min),
+        t_max=float(t_max),
+        min_keep=float(min_keep),
+    )
+
+
+def squashed_gaussian(
+    mean: jax.Array,
+    log_std: jax.Array,
+    key: jax.Array,
+    low: jax.Array,
+    high: jax.Array,
+    deterministic: bool | jax.Array = False,
+) -> tuple[jax.Array, jax.Array]:
+    """Draw ``a_theta = low + (tanh(u) + 1)/2 (high - low)``, ``u ~ N(mean, exp(log_std)^2)``.
+
+    Reparameterised (differentiable in mean and log_std). Deterministic mode uses ``u = mean``.
+    mean, log_std: (..., m); low, high: (m,). Returns a_theta (..., m) and its log-density
+    log pi_theta(a_theta) (...), including the tanh and scaling Jacobians.
+    """
+    std = jnp.exp(log_std)
+    noise = jax.random.normal(key, mean.shape, mean.dtype)
+    noise = jnp.where(deterministic, jnp.zeros_like(noise), noise)
+    u = mean + std * noise
+    squashed = jnp.tanh(u)
+    half_range = 0.5 * (high - low)
+    a_theta = low + (squashed + 1.0) * half_range
+    gauss = -0.5 * (noise**2 + LOG_2PI) - log_std
+    # log(1 - tanh(u)^2) written stably: 2 (log 2 - u - softplus(-2u)).
+    tanh_jac = 2.0 * (jnp.log(2.0) - u - jax.nn.softplus(-2.0 * u))
+    log_prob = jnp.sum(gauss - tanh_jac - jnp.log(half_range), axis=-1)
+    return a_theta, log_prob
+
+
+def blend(
+    a_theta: jax.Array,
+    log_prob_theta: jax.Array,
+    e: jax.Array,
+    temp_head: jax.Array,
+    c: SafetyConstants,
+) -> tuple[jax.Array, jax.Array, dict[str, jax.Array]]:
+    """AutoSafe: ``a = (1 - lam) a_theta + lam a_safe`` with ``lam = ERA(e'Pe, T)``.
+
+    The blend is affine in ``a_theta`` with Jacobian ``(1 - lam) I``, so
+    ``log pi_lam(a) = log pi_theta(a_theta) - m log(1 - lam)``; ``1 - lam`` is floored at
+    ``c.min_keep`` so the density stays finite at and beyond the envelope boundary.
+    a_theta: (..., m), log_prob_theta: (...), e: (..., n), temp_head: (...).
+    Returns (action (..., m), log_prob (...), extras with lam, T, risk, a_theta, a_safe).
+    """
+    z = safety.risk(c.P, e)
+    T = safety.temperature(temp_head, c.t_min, c.t_max)
+    lam = safety.era(z, T)
+    a_safe = safety.safe_action(c.K, e, c.a_star, c.low, c.high)
+    keep = 1.0 - lam
+    action = keep[..., None] * a_theta + lam[..., None] * a_safe
+    m = a_theta.shape[-1]
+    log_prob = log_prob_theta - m * jnp.log(jnp.maximum(keep, c.min_keep))
+    extras = {"lam": lam, "T": T, "risk": z, "a_theta": a_theta, "a_safe": a_safe}
+    return action, log_prob, extras
+
+
+PolicyFn = Callable[[Any, jax.Array, jax.Array, jax.Array, bool], tuple[jax.Array, dict]]

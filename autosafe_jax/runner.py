@@ -1,0 +1,278 @@
+"""The host loop: chunks of jitted training over seeds, progress, results, checkpoints, resume.
+
+Run directory layout (``run_dir``)::
+
+    config.json          the TrainConfig that produced the run
+    metrics.jsonl        one JSON row per (chunk, seed), rewritten atomically after every chunk
+    checkpoints/<chunk>/ orbax: the complete TrainState of every seed + the policy + metadata
+    done.json            written when the run finished (a sweep skips such runs)
+
+A killed run resumes from its last checkpoint and ends with results identical to an
+uninterrupted one (the whole state, keys included, is checkpointed; metrics history too).
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+import sys
+import tempfile
+import time
+from collections.abc import Callable
+from pathlib import Path
+from typing import Any
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import orbax.checkpoint as ocp
+from jax.sharding import Mesh, NamedSharding, PartitionSpec
+
+from autosafe_jax.config import TrainConfig
+from autosafe_jax.train import NAN_QUANTITIES, Trainer, TrainState, make_train
+
+
+class ConfigMismatchError(ValueError):
+    """Resuming a run directory with a different configuration."""
+
+
+class TrainingDivergedError(RuntimeError):
+    """A non-finite loss or parameter appeared; names the seed, the step and the quantity."""
+
+
+def write_atomic(path: Path, text: str) -> None:
+    """Write ``text`` to ``path`` through a temporary file and ``os.replace`` (never partial)."""
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
+    try:
+        with os.fdopen(fd, "w") as f:
+            f.write(text)
+            f.flush()
+            os.fsync(f.fileno())
+        os.chmod(tmp, 0o644)  # mkstemp makes files private; results are meant to be shared
+        os.replace(tmp, path)
+    except BaseException:
+        if os.path.exists(tmp):
+            os.unlink(tmp)
+        raise
+
+
+def seed_keys(config: TrainConfig, padded: int) -> jax.Array:
+    """(padded, 2) PRNG keys: seed i uses PRNGKey(config.seed + i); padding repeats the last."""
+    ids = [config.seed + min(i, config.seeds - 1) for i in range(padded)]
+    return jnp.stack([jax.random.PRNGKey(i) for i in ids])
+
+
+class SeedParallel:
+    """``vmap`` over the seed axis, sharded over local devices with ``shard_map``.
+
+    Seeds are padded up to a multiple of the device count (padding seeds repeat the last one
+    and are dropped from every result), so any number of seeds works on any number of devices.
+    """
+
+    def __init__(self, trainer: Trainer, devices: list[Any] | None = None) -> None:
+        self.trainer = trainer
+        self.devices = list(devices or jax.local_devices())
+        seeds = trainer.config.seeds
+        self.num_devices = min(len(self.devices), seeds)
+        self.devices = self.devices[: self.num_devices]
+        self.padded = math.ceil(seeds / self.num_devices) * self.num_devices
+        self.mesh = Mesh(np.array(self.devices), ("seed",))
+        spec = PartitionSpec("seed")
+        self.sharding = NamedSharding(self.mesh, spec)
+
+        def sharded(fn: Callable) -> Callable:
+            return jax.shard_map(
+                jax.vmap(fn), mesh=self.mesh, in_specs=spec, out_specs=spec, check_vma=False
+            )
+
+        self.init = jax.jit(sharded(trainer.init))
+        self.chunk = jax.jit(sharded(trainer.train_chunk), donate_argnums=0)
+
+    def initial_state(self) -> TrainState:
+        """Fresh state for every (padded) seed, laid out across the devices."""
+        keys = jax.device_put(seed_keys(self.trainer.config, self.padded), self.sharding)
+        return self.init(keys)
+
+    def abstract_state(self) -> Any:
+        """Shapes, dtypes and shardings of the state (for restoring a checkpoint)."""
+        keys = jax.ShapeDtypeStruct((self.padded, 2), jnp.uint32, sharding=self.sharding)
+        shapes = jax.eval_shape(self.init, keys)
+        return jax.tree.map(
+            lambda s: jax.ShapeDtypeStruct(s.shape, s.dtype, sharding=self.sharding), shapes
+        )
+
+    def compile(self, state: TrainState) -> tuple[Callable, float]:
+        """Ahead-of-time compile of one chunk; returns (executable, seconds)."""
+        start = time.perf_counter()
+        compiled = self.chunk.lower(state).compile()
+        return compiled, time.perf_counter() - start
+
+
+def metrics_rows(config: TrainConfig, chunk: int, metrics: dict[str, np.ndarray]) -> list[dict]:
+    """One JSON-able row per real seed for the chunk's host metrics (arrays of shape (seeds,))."""
+    rows = []
+    for s in range(config.seeds):
+        row: dict[str, Any] = {"chunk": chunk, "seed": config.seed + s, "seed_index": s}
+        for name, values in metrics.items():
+            value = np.asarray(values)[s]
+            row[name] = value.item() if np.issubdtype(value.dtype, np.integer) else float(value)
+        rows.append(row)
+    return rows
+
+
+def check_finite(config: TrainConfig, metrics: dict[str, np.ndarray], run_dir: Path) -> None:
+    """Raise ``TrainingDivergedError`` naming the seed, step and quantity of the first NaN/Inf."""
+    nan_step = np.asarray(metrics["nan_step"])[: config.seeds]
+    for s in np.flatnonzero(nan_step >= 0):
+        what = NAN_QUANTITIES[int(np.asarray(metrics["nan_what"])[s])]
+        raise TrainingDivergedError(
+            f"{config.task}/{config.method}: seed index {s} (seed {config.seed + s}) produced a "
+            f"non-finite {what} at env step {int(nan_step[s])}; the last good checkpoint in "
+            f"{run_dir / 'checkpoints'} is kept"
+        )
+
+
+def _format_eta(seconds: float) -> str:
+    seconds = max(0, int(seconds))
+    h, rest = divmod(seconds, 3600)
+    m, s = divmod(rest, 60)
+    return f"{h}h{m:02d}m" if h else f"{m}m{s:02d}s"
+
+
+def progress_line(config: TrainConfig, rows: list[dict], rate: float, eta: float) -> str:
+    """One human line: steps, seed-steps/s, ETA, eval return (mean ± s.e.) and violations."""
+    returns = np.array([r["eval_return"] for r in rows])
+    se = returns.std(ddof=1) / np.sqrt(len(returns)) if len(returns) > 1 else 0.0
+    violations = sum(r["train_violations"] for r in rows)
+    step = rows[0]["step"]
+    return (
+        f"[{config.task}/{config.method}] step {step}/{config.total_steps} "
+        f"({100 * step / config.total_steps:.0f}%) | {rate:.0f} seed-steps/s "
+        f"({config.seeds} seeds) | ETA {_format_eta(eta)} | eval return "
+        f"{returns.mean():.2f} ± {se:.2f} | train violations {violations} | "
+        f"lam {np.mean([r['lam_mean'] for r in rows]):.3f}"
+    )
+
+
+def _manager(run_dir: Path) -> ocp.CheckpointManager:
+    options = ocp.CheckpointManagerOptions(max_to_keep=2, create=True)
+    return ocp.CheckpointManager((run_dir / "checkpoints").absolute(), options=options)
+
+
+def check_config(config: TrainConfig, run_dir: Path) -> None:
+    """Write ``config.json`` for a new run; for an existing one, refuse a different config."""
+    path = run_dir / "config.json"
+    if path.exists():
+        stored = TrainConfig.from_dict(json.loads(path.read_text()))
+        diff = stored.differences(config)
+        if diff:
+            details = ", ".join(
+                f"{k}: stored {stored.to_dict()[k]!r} vs requested {config.to_dict()[k]!r}"
+                for k in diff
+            )
+            raise ConfigMismatchError(
+                f"{run_dir} holds a run with a different config ({details}); use another "
+                "output directory or delete it"
+            )
+    else:
+        write_atomic(path, json.dumps(config.to_dict(), indent=2) + "\n")
+
+
+def run(
+    config: TrainConfig,
+    run_dir: str | Path,
+    *,
+    log: Callable[[str], None] | None = None,
+    max_chunks: int | None = None,
+) -> list[dict]:
+    """Train ``config`` in ``run_dir`` (resuming if a checkpoint is there); return metric rows.
+
+    ``max_chunks`` stops after that many chunks in this call (to simulate an interruption).
+    """
+    run_dir = Path(run_dir)
+    log = log or (lambda line: print(line, file=sys.stderr, flush=True))
+    run_dir.mkdir(parents=True, exist_ok=True)
+    check_config(config, run_dir)
+    done_path = run_dir / "done.json"
+    if done_path.exists():
+        log(f"[{config.task}/{config.method}] already finished in {run_dir}; skipping")
+        return read_metrics(run_dir)
+
+    trainer = make_train(config)
+    parallel = SeedParallel(trainer)
+    manager = _manager(run_dir)
+    history: list[dict] = []
+    latest = manager.latest_step()
+    if latest is None:
+        state = parallel.initial_state()
+        first_chunk = 0
+    else:
+        restored = manager.restore(
+            latest,
+            args=ocp.args.Composite(
+                state=ocp.args.StandardRestore(parallel.abstract_state()),
+                meta=ocp.args.JsonRestore(),
+            ),
+        )
+        state, meta = restored["state"], restored["meta"]
+        history = meta["history"]
+        first_chunk = latest + 1
+        log(f"[{config.task}/{config.method}] resuming after chunk {latest} from {run_dir}")
+
+    compiled, compile_s = parallel.compile(state)
+    log(
+        f"[{config.task}/{config.method}] compiled one chunk of {config.chunk_steps} steps x "
+        f"{config.seeds} seeds on {parallel.num_devices} device(s) in {compile_s:.1f} s"
+    )
+    timing = {"compile_s": compile_s, "chunk_s": []}
+    last = (
+        config.num_chunks
+        if max_chunks is None
+        else min(config.num_chunks, first_chunk + max_chunks)
+    )
+    for chunk in range(first_chunk, last):
+        start = time.perf_counter()
+        state, metrics = compiled(state)
+        metrics = jax.device_get(metrics)
+        elapsed = time.perf_counter() - start
+        check_finite(config, metrics, run_dir)
+        rows = metrics_rows(config, chunk, metrics)
+        history.extend(rows)
+        manager.save(
+            chunk,
+            args=ocp.args.Composite(
+                state=ocp.args.StandardSave(state),
+                policy=ocp.args.StandardSave(state.agent.actor_params),
+                meta=ocp.args.JsonSave({"history": history, "config": config.to_dict()}),
+            ),
+        )
+        manager.wait_until_finished()
+        write_atomic(run_dir / "metrics.jsonl", "".join(json.dumps(r) + "\n" for r in history))
+        timing["chunk_s"].append(elapsed)
+        rate = config.seeds * config.chunk_steps / elapsed
+        eta = (config.num_chunks - chunk - 1) * elapsed
+        log(progress_line(config, rows, rate, eta))
+    if last == config.num_chunks:
+        summary = {
+            "compile_s": compile_s,
+            "mean_chunk_s": float(np.mean(timing["chunk_s"])) if timing["chunk_s"] else None,
+            "seed_steps_per_s": (
+                config.seeds * config.chunk_steps / float(np.mean(timing["chunk_s"]))
+                if timing["chunk_s"]
+                else None
+            ),
+            "devices": parallel.num_devices,
+        }
+        write_atomic(done_path, json.dumps(summary, indent=2) + "\n")
+    manager.close()
+    return history
+
+
+def read_metrics(run_dir: str | Path) -> list[dict]:
+    """The metric rows of a run directory (empty if none were written yet)."""
+    path = Path(run_dir) / "metrics.jsonl"
+    if not path.exists():
+        return []
+    return [json.loads(line) for line in path.read_text().splitlines() if line.strip()]

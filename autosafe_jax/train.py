@@ -1,0 +1,276 @@
+"""The jit-compiled training chunk: ``lax.scan`` over env step + buffer insert + SAC update,
+ending in a deterministic evaluation. Unbatched here; the runner vmaps it over seeds.
+
+    trainer = make_train(config)
+    state = trainer.init(jax.random.PRNGKey(0))
+    state, metrics = trainer.train_chunk(state)
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from typing import Any, NamedTuple
+
+import jax
+import jax.numpy as jnp
+from flax import struct
+
+import envs_mjx
+from autosafe_jax import buffer as replay
+from autosafe_jax.config import TrainConfig
+from autosafe_jax.methods import get_method
+from autosafe_jax.policy import SafetyConstants, make_constants, squashed_gaussian
+from autosafe_jax.sac import Agent, AgentState, Transition, make_agent
+from envs_mjx.base import AutoResetWrapper, EnvState, SafeEnv
+
+# Codes for the first non-finite quantity a seed met (``TrainState.nan_what``).
+NAN_QUANTITIES = ("none", "critic_loss", "actor_loss", "alpha", "parameters")
+
+
+@struct.dataclass
+class TrainState:
+    """Everything one seed's run needs to resume exactly.
+
+    agent: parameters, targets, optimiser states, log(alpha); buffer: the replay ring;
+    env_state: the (auto-resetting) environment; key: the PRNG key; step: env steps done;
+    episodes / violations: finished training episodes and those that ended in a violation
+    (cumulative); episode_return: running return of the current training episode;
+    nan_step / nan_what: first step with a non-finite quantity (-1 / 0 when none).
+    """
+
+    agent: AgentState
+    buffer: replay.BufferState
+    env_state: EnvState
+    key: jax.Array
+    step: jax.Array
+    episodes: jax.Array
+    violations: jax.Array
+    episode_return: jax.Array
+    nan_step: jax.Array
+    nan_what: jax.Array
+
+
+class Trainer(NamedTuple):
+    """Pure functions and constants of one configured run (one seed; vmap for more)."""
+
+    config: TrainConfig
+    env: SafeEnv
+    constants: SafetyConstants
+    agent: Agent
+    init: Callable[[jax.Array], TrainState]
+    train_chunk: Callable[[TrainState], tuple[TrainState, dict[str, jax.Array]]]
+    evaluate: Callable[[Any, jax.Array], dict[str, jax.Array]]
+
+
+def make_env(config: TrainConfig) -> SafeEnv:
+    """The task's environment with the run's episode length and overrides."""
+    return envs_mjx.make(
+        config.task, episode_length=config.episode_length, **dict(config.env_overrides)
+    )
+
+
+def make_train(config: TrainConfig) -> Trainer:
+    """Build the pure training functions for ``config`` (loads the task's envelope once)."""
+    from lmi.envelope import load_envelope
+
+    method = get_method(config.method)
+    env = make_env(config)
+    train_env = AutoResetWrapper(env)
+    envelope = load_envelope(config.task)
+    constants = make_constants(
+        envelope, env.action_low, env.action_high, config.t_min, config.t_max, config.min_keep
+    )
+    agent = make_agent(config, method, constants)
+    obs_size, action_size = int(env.observation_size), int(env.action_size)
+
+    def init(key: jax.Array) -> TrainState:
+        """A fresh run from PRNG key ``key``."""
+        k_agent, k_env, k_run = jax.random.split(key, 3)
+        env_state = train_env.reset(k_env)
+        example = Transition(
+            obs=env_state.obs,
+            safety_state=env_state.safety_state,
+            action=jnp.zeros((action_size,), jnp.float32),
+            reward=jnp.float32(0.0),
+            discount=jnp.float32(1.0),
+            next_obs=env_state.obs,
+            next_safety_state=env_state.safety_state,
+        )
+        return TrainState(
+            agent=agent.init(k_agent, obs_size, action_size),
+            buffer=replay.init(example, config.buffer_size),
+            env_state=env_state,
+            key=k_run,
+            step=jnp.int32(0),
+            episodes=jnp.int32(0),
+            violations=jnp.int32(0),
+            episode_return=jnp.float32(0.0),
+            nan_step=jnp.int32(-1),
+            nan_what=jnp.int32(0),
+        )
+
+    def act(
+        actor_params: Any,
+        env_state: EnvState,
+        key: jax.Array,
+        uniform: jax.Array,
+        warming_up: jax.Array,
+    ) -> tuple[jax.Array, jax.Array, dict[str, jax.Array]]:
+        """Exploration action: during warm-up ``a_theta`` is uniform in the action box, and
+        either way the method composes the executed action (AutoSafe stays safe)."""
+        mean, log_std, temp_head = agent.actor.apply(actor_params, env_state.obs)
+        a_theta, log_prob = squashed_gaussian(mean, log_std, key, constants.low, constants.high)
+        a_theta = jnp.where(warming_up, uniform, a_theta)
+        return method.act(a_theta, log_prob, env_state.safety_state, temp_head, constants)
+
+    def one_step(ts: TrainState, _: Any) -> tuple[TrainState, dict[str, jax.Array]]:
+        key, k_act, k_warm, k_sample, k_update = jax.random.split(ts.key, 5)
+        env_state = ts.env_state
+        warming_up = ts.step < config.warmup_steps
+        uniform = jax.random.uniform(
+            k_warm, (action_size,), minval=constants.low, maxval=constants.high
+        )
+        action, _, extras = act(ts.agent.actor_params, env_state, k_act, uniform, warming_up)
+        next_env = train_env.step(env_state, action)
+        final_e = next_env.info["final_safety_state"]
+        reward = method.shape_reward(next_env.reward, env_state.safety_state, final_e, constants)
+        transition = Transition(
+            obs=env_state.obs,
+            safety_state=env_state.safety_state,
+            action=action,
+            reward=reward,
+            discount=1.0 - next_env.violation,
+            next_obs=next_env.info["final_obs"],
+            next_safety_state=final_e,
+        )
+        buf = replay.add(ts.buffer, transition)
+        batch = replay.sample(buf, k_sample, config.batch_size)
+        learning = jnp.logical_and(~warming_up, replay.can_sample(buf, config.batch_size))
+        new_agent, info = agent.update(ts.agent, batch, k_update)
+        agent_state = jax.tree.map(
+            lambda new, old: jnp.where(learning, new, old), new_agent, ts.agent
+        )
+
+        ended = next_env.done > 0.5
+        episode_return = ts.episode_return + next_env.reward
+        bad = (
+            jnp.stack(
+                [
+                    ~jnp.isfinite(info.critic_loss),
+                    ~jnp.isfinite(info.actor_loss),
+                    ~jnp.isfinite(info.alpha),
+                ]
+            )
+            & learning
+        )
+        first_bad = jnp.argmax(bad) + 1
+        record_nan = jnp.logical_and(jnp.any(bad), ts.nan_step < 0)
+        new_ts = TrainState(
+            agent=agent_state,
+            buffer=buf,
+            env_state=next_env,
+            key=key,
+            step=ts.step + 1,
+            episodes=ts.episodes + ended.astype(jnp.int32),
+            violations=ts.violations + (next_env.violation > 0.5).astype(jnp.int32),
+            episode_return=jnp.where(ended, 0.0, episode_return),
+            nan_step=jnp.where(record_nan, ts.step, ts.nan_step),
+            nan_what=jnp.where(record_nan, first_bad, ts.nan_what),
+        )
+        learn_f = learning.astype(jnp.float32)
+        out = {
+            "critic_loss": info.critic_loss * learn_f,
+            "actor_loss": info.actor_loss * learn_f,
+            "entropy": info.entropy * learn_f,
+            "learning": learn_f,
+            "lam": extras["lam"],
+            "T": extras["T"],
+            "risk": extras["risk"],
+            "intervened": extras["intervened"],
+            "ended": ended.astype(jnp.float32),
+            "ended_return": jnp.where(ended, episode_return, 0.0),
+        }
+        return new_ts, out
+
+    def evaluate(actor_params: Any, key: jax.Array) -> dict[str, jax.Array]:
+        """Deterministic episodes (``config.eval_episodes`` in parallel, full length).
+
+        Returns mean return, number of episodes that ended in a violation, mean lam.
+        """
+        keys = jax.random.split(key, config.eval_episodes)
+        start = jax.vmap(env.reset)(keys)
+
+        def body(carry, _):
+            state, alive, ret, violated, lam_sum = carry
+            action, _, extras = agent.draw(
+                actor_params, state.obs, state.safety_state, key, deterministic=True
+            )
+            nxt = jax.vmap(env.step)(state, action)
+            ret = ret + alive * nxt.reward
+            lam_sum = lam_sum + alive * extras["lam"]
+            violated = jnp.maximum(violated, alive * nxt.violation)
+            alive = alive * (1.0 - nxt.done)
+            return (nxt, alive, ret, violated, lam_sum), None
+
+        n = config.eval_episodes
+        zeros = jnp.zeros((n,), jnp.float32)
+        carry = (start, jnp.ones((n,), jnp.float32), zeros, zeros, zeros)
+        (_, _, ret, violated, lam_sum), _ = jax.lax.scan(
+            body, carry, None, length=config.episode_length
+        )
+        return {
+            "eval_return": jnp.mean(ret),
+            "eval_violations": jnp.sum(violated),
+            "eval_lam": jnp.mean(lam_sum) / config.episode_length,
+        }
+
+    def train_chunk(ts: TrainState) -> tuple[TrainState, dict[str, jax.Array]]:
+        """``config.chunk_steps`` env steps with updates, then one evaluation."""
+        ts, per_step = jax.lax.scan(one_step, ts, None, length=config.chunk_steps)
+        eval_key = jax.random.fold_in(ts.key, ts.step)
+        eval_metrics = evaluate(ts.agent.actor_params, eval_key)
+        params_ok = jnp.all(
+            jnp.stack(
+                [
+                    jnp.all(jnp.isfinite(leaf))
+                    for leaf in jax.tree.leaves((ts.agent.actor_params, ts.agent.critic_params))
+                ]
+            )
+        )
+        params_bad = jnp.logical_and(~params_ok, ts.nan_step < 0)
+        ts = ts.replace(
+            nan_step=jnp.where(params_bad, ts.step, ts.nan_step),
+            nan_what=jnp.where(params_bad, len(NAN_QUANTITIES) - 1, ts.nan_what),
+        )
+        learned = jnp.maximum(jnp.sum(per_step["learning"]), 1.0)
+        finished = jnp.sum(per_step["ended"])
+        metrics = {
+            "step": ts.step,
+            "episodes": ts.episodes,
+            "train_violations": ts.violations,
+            "train_return": jnp.sum(per_step["ended_return"]) / jnp.maximum(finished, 1.0),
+            "train_episodes_in_chunk": finished,
+            "critic_loss": jnp.sum(per_step["critic_loss"]) / learned,
+            "actor_loss": jnp.sum(per_step["actor_loss"]) / learned,
+            "entropy": jnp.sum(per_step["entropy"]) / learned,
+            "alpha": jnp.exp(ts.agent.log_alpha),
+            "lam_mean": jnp.mean(per_step["lam"]),
+            "T_mean": jnp.mean(per_step["T"]),
+            "lam_above_half": jnp.mean((per_step["lam"] > 0.5).astype(jnp.float32)),
+            "intervention_rate": jnp.mean(per_step["intervened"]),
+            "risk_mean": jnp.mean(per_step["risk"]),
+            "nan_step": ts.nan_step,
+            "nan_what": ts.nan_what,
+            **eval_metrics,
+        }
+        return ts, metrics
+
+    return Trainer(
+        config=config,
+        env=env,
+        constants=constants,
+        agent=agent,
+        init=init,
+        train_chunk=train_chunk,
+        evaluate=evaluate,
+    )

@@ -1,0 +1,105 @@
+"""Run the paper's experiments for one task: every requested method, all seeds, then plot.
+
+    python -m experiments.sweep --task cartpole --seeds 5
+    make sweep TASK=glucose SEEDS=5 METHODS=sac,autosafe STEPS=20000
+
+Re-running the same command skips finished runs and resumes interrupted ones from their last
+checkpoint, so a long sweep can be completed after any interruption. Results live under
+``<out>/<task>/<method>/`` (see ``autosafe_jax.runner`` for the files).
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+import time
+from pathlib import Path
+
+from autosafe_jax.config import TASK_DEFAULTS, paper_config
+from autosafe_jax.methods import method_names
+
+# The methods of the paper's Figure 4 that exist so far (more arrive with the baselines).
+PAPER_METHODS = ("sac", "autosafe")
+
+
+def parse_methods(text: str | None) -> list[str]:
+    """Comma-separated method names (default: the paper's set); unknown names are an error."""
+    if not text:
+        return list(PAPER_METHODS)
+    names = [m.strip() for m in text.split(",") if m.strip()]
+    valid = method_names()
+    unknown = [m for m in names if m not in valid]
+    if unknown:
+        raise SystemExit(f"error: unknown method(s) {unknown}; valid methods: {', '.join(valid)}")
+    return names
+
+
+def build_parser() -> argparse.ArgumentParser:
+    """The CLI (``--help`` explains every option)."""
+    parser = argparse.ArgumentParser(
+        prog="python -m experiments.sweep",
+        description=__doc__,
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+    )
+    parser.add_argument(
+        "--task", required=True, help=f"one of: {', '.join(t for t in TASK_DEFAULTS)}"
+    )
+    parser.add_argument("--seeds", type=int, default=5, help="seeds per method (default 5)")
+    parser.add_argument(
+        "--methods",
+        default=None,
+        help=f"comma-separated subset of: {', '.join(method_names())} "
+        f"(default: {','.join(PAPER_METHODS)})",
+    )
+    parser.add_argument(
+        "--steps", type=int, default=None, help="env steps per seed (default: the paper's)"
+    )
+    parser.add_argument(
+        "--chunk-steps",
+        type=int,
+        default=None,
+        help="steps per jitted chunk = evaluation period (default 10000, Table 1)",
+    )
+    parser.add_argument("--seed", type=int, default=0, help="base seed (seed i = base + i)")
+    parser.add_argument("--out", default="runs", help="results root (default: runs/)")
+    parser.add_argument("--no-plot", action="store_true", help="skip the Figure 4 plot")
+    return parser
+
+
+def main(argv: list[str] | None = None) -> int:
+    """Entry point: run (or resume, or skip) each method, then draw the task's figure."""
+    args = build_parser().parse_args(argv)
+    if args.task not in TASK_DEFAULTS:
+        raise SystemExit(
+            f"error: unknown task {args.task!r}; known tasks: {', '.join(TASK_DEFAULTS)}"
+        )
+    methods = parse_methods(args.methods)
+    from autosafe_jax.runner import run
+
+    out = Path(args.out)
+    started = time.perf_counter()
+    for method in methods:
+        overrides: dict = {"seeds": args.seeds, "seed": args.seed}
+        if args.steps is not None:
+            overrides["total_steps"] = args.steps
+        if args.chunk_steps is not None:
+            overrides["chunk_steps"] = overrides["eval_every"] = args.chunk_steps
+        elif args.steps is not None and args.steps < 10_000:
+            overrides["chunk_steps"] = overrides["eval_every"] = args.steps
+        config = paper_config(args.task, method, **overrides)
+        run(config, out / args.task / method)
+    print(
+        f"sweep {args.task}: {', '.join(methods)} x {args.seeds} seeds done in "
+        f"{time.perf_counter() - started:.0f} s",
+        file=sys.stderr,
+    )
+    if not args.no_plot:
+        from experiments.plot import plot_task
+
+        path = plot_task(args.task, out)
+        print(f"figure: {path}", file=sys.stderr)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
