@@ -42,7 +42,11 @@ def init(example: Any, capacity: int) -> BufferState:
 def add(state: BufferState, item: Any) -> BufferState:
     """Write one item (same structure as the example) at ``position``, overwriting the oldest."""
     capacity = state.capacity
-    data = jax.tree.map(lambda buf, x: buf.at[state.position].set(x), state.data, item)
+    data = jax.tree.map(
+        lambda buf, x: jax.lax.dynamic_update_index_in_dim(buf, x, state.position, 0),
+        state.data,
+        item,
+    )
     return BufferState(
         data=data,
         position=(state.position + 1) % capacity,
@@ -50,10 +54,35 @@ def add(state: BufferState, item: Any) -> BufferState:
     )
 
 
+def add_block(state: BufferState, items: Any) -> BufferState:
+    """Write a block of items (every leaf with a leading axis L) at ``position`` in one slice.
+
+    Requires ``capacity % L == 0`` and that every write is a block of the same L, so a block
+    never wraps around the end of the ring (``TrainConfig`` checks this).
+    """
+    length = int(jax.tree.leaves(items)[0].shape[0])
+    capacity = state.capacity
+    data = jax.tree.map(
+        lambda buf, x: jax.lax.dynamic_update_slice_in_dim(buf, x, state.position, 0),
+        state.data,
+        items,
+    )
+    return BufferState(
+        data=data,
+        position=(state.position + length) % capacity,
+        size=jnp.minimum(state.size + length, capacity),
+    )
+
+
 def sample(state: BufferState, key: jax.Array, batch_size: int) -> Any:
-    """Uniformly sample ``batch_size`` stored items (with replacement). Needs ``size >= 1``."""
+    """Uniformly sample ``batch_size`` stored items (with replacement). Needs ``size >= 1``.
+
+    Call it on the state returned by ``add`` (write, then read): XLA then updates the ring in
+    place; reading first makes it copy the whole buffer every step of a scan (measured: 1.1 ms
+    per step at 200k x 10 floats).
+    """
     idx = jax.random.randint(key, (batch_size,), 0, jnp.maximum(state.size, 1))
-    return jax.tree.map(lambda buf: buf[idx], state.data)
+    return jax.tree.map(lambda buf: buf.at[idx].get(mode="promise_in_bounds"), state.data)
 
 
 def can_sample(state: BufferState, batch_size: int) -> jax.Array:

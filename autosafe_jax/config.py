@@ -37,6 +37,11 @@ class TrainConfig:
     eval_every: int = 10_000  # env steps between deterministic evaluations (Table 1)
     eval_episodes: int = 5  # episodes per evaluation, run in parallel
     chunk_steps: int = 10_000  # env steps per jitted chunk (a chunk ends with an evaluation)
+    # Transitions are staged and written into the replay ring in blocks of this many steps
+    # (they become sampleable at the end of their block; one update per env step still holds).
+    # Writing the ring once per block instead of once per step keeps XLA from copying the whole
+    # buffer inside the scan (see buffer.add_block).
+    insert_block: int = 50
     t_min: float = 1.0  # ERA temperature range (App. D.1.2)
     t_max: float = 25.0
     min_keep: float = 1e-3  # floor on 1 - lam in the blended log-density
@@ -56,6 +61,11 @@ class TrainConfig:
             raise ValueError(
                 f"total_steps ({self.total_steps}) must be a multiple of chunk_steps "
                 f"({self.chunk_steps})"
+            )
+        if self.chunk_steps % self.insert_block or self.buffer_size % self.insert_block:
+            raise ValueError(
+                f"insert_block ({self.insert_block}) must divide chunk_steps ({self.chunk_steps}) "
+                f"and buffer_size ({self.buffer_size})"
             )
         if not 0.0 < self.gamma <= 1.0:
             raise ValueError(f"gamma must be in (0, 1], got {self.gamma}")

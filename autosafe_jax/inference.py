@@ -95,9 +95,9 @@ def load_policy(run_dir: str | Path, seed_index: int = 0) -> LoadedPolicy:
         raise FileNotFoundError(f"{run_dir} has no checkpoint yet")
     actor = Actor(hidden=config.hidden, action_size=int(env.action_size))
     one = jax.eval_shape(actor.init, jax.random.PRNGKey(0), jnp.zeros(env.observation_size))
-    # The checkpoint stores every (padded) seed; read the leading size from its metadata.
-    meta = manager.item_metadata(step)["policy"]
-    padded = jax.tree.leaves(meta)[0].shape[0]
+    # The checkpoint stores every (padded) seed; the metadata says how many.
+    meta = manager.restore(step, args=ocp.args.Composite(meta=ocp.args.JsonRestore()))["meta"]
+    padded = int(meta["padded_seeds"])
     abstract = jax.tree.map(lambda s: jax.ShapeDtypeStruct((padded, *s.shape), s.dtype), one)
     try:
         restored = manager.restore(

@@ -245,7 +245,13 @@ def run(
             args=ocp.args.Composite(
                 state=ocp.args.StandardSave(state),
                 policy=ocp.args.StandardSave(state.agent.actor_params),
-                meta=ocp.args.JsonSave({"history": history, "config": config.to_dict()}),
+                meta=ocp.args.JsonSave(
+                    {
+                        "history": history,
+                        "config": config.to_dict(),
+                        "padded_seeds": parallel.padded,
+                    }
+                ),
             ),
         )
         manager.wait_until_finished()

@@ -123,7 +123,12 @@ def make_train(config: TrainConfig) -> Trainer:
         a_theta = jnp.where(warming_up, uniform, a_theta)
         return method.act(a_theta, log_prob, env_state.safety_state, temp_head, constants)
 
-    def one_step(ts: TrainState, _: Any) -> tuple[TrainState, dict[str, jax.Array]]:
+    def one_step(
+        carry: tuple[TrainState, Transition], index: jax.Array
+    ) -> tuple[tuple[TrainState, Transition], dict[str, jax.Array]]:
+        """One env step + one update; the transition goes into the staging block at ``index``
+        (``ts.buffer`` is only read here, so XLA keeps it in place)."""
+        ts, staged = carry
         key, k_act, k_warm, k_sample, k_update = jax.random.split(ts.key, 5)
         env_state = ts.env_state
         warming_up = ts.step < config.warmup_steps
@@ -143,9 +148,13 @@ def make_train(config: TrainConfig) -> Trainer:
             next_obs=next_env.info["final_obs"],
             next_safety_state=final_e,
         )
-        buf = replay.add(ts.buffer, transition)
-        batch = replay.sample(buf, k_sample, config.batch_size)
-        learning = jnp.logical_and(~warming_up, replay.can_sample(buf, config.batch_size))
+        staged = jax.tree.map(
+            lambda block, x: jax.lax.dynamic_update_index_in_dim(block, x, index, 0),
+            staged,
+            transition,
+        )
+        batch = replay.sample(ts.buffer, k_sample, config.batch_size)
+        learning = jnp.logical_and(~warming_up, replay.can_sample(ts.buffer, config.batch_size))
         new_agent, info = agent.update(ts.agent, batch, k_update)
         agent_state = jax.tree.map(
             lambda new, old: jnp.where(learning, new, old), new_agent, ts.agent
@@ -167,7 +176,7 @@ def make_train(config: TrainConfig) -> Trainer:
         record_nan = jnp.logical_and(jnp.any(bad), ts.nan_step < 0)
         new_ts = TrainState(
             agent=agent_state,
-            buffer=buf,
+            buffer=ts.buffer,
             env_state=next_env,
             key=key,
             step=ts.step + 1,
@@ -190,7 +199,18 @@ def make_train(config: TrainConfig) -> Trainer:
             "ended": ended.astype(jnp.float32),
             "ended_return": jnp.where(ended, episode_return, 0.0),
         }
-        return new_ts, out
+        return (new_ts, staged), out
+
+    def one_block(ts: TrainState, _: Any) -> tuple[TrainState, dict[str, jax.Array]]:
+        """``config.insert_block`` steps, then the staged transitions go into the ring."""
+        staged = jax.tree.map(
+            lambda leaf: jnp.zeros((config.insert_block, *leaf.shape[1:]), leaf.dtype),
+            ts.buffer.data,
+        )
+        (ts, staged), out = jax.lax.scan(
+            one_step, (ts, staged), jnp.arange(config.insert_block)
+        )
+        return ts.replace(buffer=replay.add_block(ts.buffer, staged)), out
 
     def evaluate(actor_params: Any, key: jax.Array) -> dict[str, jax.Array]:
         """Deterministic episodes (``config.eval_episodes`` in parallel, full length).
@@ -226,7 +246,10 @@ def make_train(config: TrainConfig) -> Trainer:
 
     def train_chunk(ts: TrainState) -> tuple[TrainState, dict[str, jax.Array]]:
         """``config.chunk_steps`` env steps with updates, then one evaluation."""
-        ts, per_step = jax.lax.scan(one_step, ts, None, length=config.chunk_steps)
+        ts, per_block = jax.lax.scan(
+            one_block, ts, None, length=config.chunk_steps // config.insert_block
+        )
+        per_step = jax.tree.map(lambda x: x.reshape(-1, *x.shape[2:]), per_block)
         eval_key = jax.random.fold_in(ts.key, ts.step)
         eval_metrics = evaluate(ts.agent.actor_params, eval_key)
         params_ok = jnp.all(

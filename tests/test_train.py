@@ -1,0 +1,159 @@
+"""The training loop: seeds vmapped = seeds alone, determinism, resume, NaN errors, learning."""
+
+from __future__ import annotations
+
+import json
+
+import jax
+import numpy as np
+import pytest
+
+from autosafe_jax import load_policy
+from autosafe_jax.config import TrainConfig, paper_config
+from autosafe_jax.runner import (
+    ConfigMismatchError,
+    SeedParallel,
+    TrainingDivergedError,
+    read_metrics,
+    run,
+)
+from autosafe_jax.train import make_train
+
+TINY = dict(
+    total_steps=600,
+    chunk_steps=200,
+    eval_every=200,
+    buffer_size=1000,
+    hidden=(16, 16),
+    batch_size=16,
+    warmup_steps=50,
+    eval_episodes=2,
+    episode_length=100,
+    insert_block=50,
+)
+
+
+def tiny(method: str = "autosafe", **overrides) -> TrainConfig:
+    return paper_config("cartpole", method, **{**TINY, **overrides})
+
+
+@pytest.fixture(scope="module")
+def two_seed_chunk():
+    """One chunk for two seeds through the sharded/vmapped path, and the trainer."""
+    config = tiny(seeds=2)
+    parallel = SeedParallel(make_train(config))
+    state = parallel.initial_state()
+    _, metrics = parallel.chunk(state)
+    return parallel.trainer, jax.device_get(metrics)
+
+
+def test_vmapped_seeds_equal_per_seed_runs(two_seed_chunk):
+    """Seed i of a vmapped run is exactly what seed i gives when run with other seeds beside it
+    (no leakage across the seed axis), and it agrees with an unbatched single-seed run up to
+    float32 reassociation (XLA batches the matmuls differently, so sums round differently and
+    the difference grows along a run; checked loosely here on the first chunk's counters)."""
+    trainer, batched = two_seed_chunk
+    for i in range(2):
+        key = jax.random.PRNGKey(trainer.config.seed + i)
+        pair = jax.numpy.stack([key, key])
+        _, alone = jax.jit(jax.vmap(trainer.train_chunk))(jax.vmap(trainer.init)(pair))
+        alone = jax.device_get(alone)
+        for name, value in batched.items():
+            np.testing.assert_array_equal(value[i], alone[name][0], err_msg=name)
+        _, single = jax.jit(trainer.train_chunk)(trainer.init(key))
+        assert int(single["step"]) == int(batched["step"][i])
+        np.testing.assert_allclose(single["eval_return"], batched["eval_return"][i], rtol=0.05)
+    assert batched["eval_return"][0] != batched["eval_return"][1]  # seeds really differ
+
+
+def test_same_seed_gives_identical_numbers(two_seed_chunk):
+    trainer, first = two_seed_chunk
+    parallel = SeedParallel(trainer)
+    _, again = parallel.chunk(parallel.initial_state())
+    again = jax.device_get(again)
+    for name, value in first.items():
+        np.testing.assert_array_equal(value, again[name], err_msg=name)
+
+
+def test_resume_equals_uninterrupted_and_skips_finished(tmp_path):
+    config = tiny(seeds=2)
+    whole = run(config, tmp_path / "whole", log=lambda _: None)
+    lines: list[str] = []
+    part = run(config, tmp_path / "split", log=lines.append, max_chunks=1)
+    assert len(part) == 2 and not (tmp_path / "split" / "done.json").exists()
+    rest = run(config, tmp_path / "split", log=lines.append)
+    assert any("resuming after chunk 0" in line for line in lines)
+    assert rest == whole
+    assert read_metrics(tmp_path / "split") == whole
+    assert (tmp_path / "split" / "done.json").exists()
+    assert run(config, tmp_path / "split", log=lines.append) == whole
+    assert "already finished" in lines[-1]
+    stored = json.loads((tmp_path / "split" / "config.json").read_text())
+    assert TrainConfig.from_dict(stored) == config
+
+    policy = load_policy(tmp_path / "split", seed_index=1)
+    state = policy.env.reset(jax.random.PRNGKey(3))
+    action, extras = policy(state.obs, state.safety_state, jax.random.PRNGKey(4))
+    assert action.shape == (1,) and set(extras) >= {"lam", "T", "risk", "a_theta", "a_safe"}
+    assert 0.0 <= float(extras["lam"]) <= 1.0
+
+    with pytest.raises(ConfigMismatchError, match=r"gamma: stored 0.99 vs requested 0.9"):
+        run(tiny(seeds=2, gamma=0.9), tmp_path / "split")
+
+
+def test_nan_stops_the_run_naming_seed_step_and_quantity(tmp_path):
+    # A NaN critic rate poisons the critic in the first update (step 50, after warm-up); the
+    # actor loss of that same update already reads the poisoned critic.
+    config = tiny(seeds=1, critic_lr=float("nan"), total_steps=200)
+    with pytest.raises(
+        TrainingDivergedError, match=r"seed 0\).*non-finite actor_loss at env step 50;"
+    ):
+        run(config, tmp_path / "nan", log=lambda _: None)
+    assert not list((tmp_path / "nan").glob("checkpoints/*"))  # nothing bad was saved
+
+
+def test_config_errors_name_the_bad_value():
+    with pytest.raises(ValueError, match="unknown task 'nope'"):
+        paper_config("nope")
+    with pytest.raises(ValueError, match=r"unknown config field\(s\) \['bogus'\]"):
+        paper_config("cartpole", bogus=1)
+    with pytest.raises(ValueError, match="must be a multiple of chunk_steps"):
+        tiny(total_steps=650)
+
+
+def test_short_cartpole_run_learns_and_autosafe_stays_safe():
+    """A few thousand steps beat the untrained policy, with zero training violations."""
+    config = paper_config(
+        "cartpole",
+        "autosafe",
+        seeds=2,
+        total_steps=6000,
+        chunk_steps=3000,
+        eval_every=3000,
+        buffer_size=6000,
+        hidden=(64, 64),
+        batch_size=64,
+        warmup_steps=500,
+        eval_episodes=4,
+        episode_length=200,
+        actor_lr=1e-3,
+        critic_lr=1e-3,
+    )
+    parallel = SeedParallel(make_train(config))
+    state = parallel.initial_state()
+    trainer = parallel.trainer
+    untrained = [
+        float(
+            trainer.evaluate(
+                jax.tree.map(lambda x: x[i], state.agent.actor_params), jax.random.PRNGKey(9)
+            )["eval_return"]
+        )
+        for i in range(2)
+    ]
+    for _ in range(config.num_chunks):
+        state, metrics = parallel.chunk(state)
+    metrics = jax.device_get(metrics)
+    trained = metrics["eval_return"][:2]
+    assert np.all(trained > np.array(untrained) + 5.0), (untrained, trained)
+    assert np.all(metrics["train_violations"][:2] == 0)
+    assert np.all(metrics["nan_step"][:2] == -1)
