@@ -145,7 +145,7 @@ def test_short_cartpole_run_learns_and_autosafe_stays_safe():
     untrained = [
         float(
             trainer.evaluate(
-                jax.tree.map(lambda x: x[i], state.agent.actor_params), jax.random.PRNGKey(9)
+                jax.tree.map(lambda x, i=i: x[i], state.agent.actor_params), jax.random.PRNGKey(9)
             )["eval_return"]
         )
         for i in range(2)
