@@ -207,9 +207,7 @@ def make_train(config: TrainConfig) -> Trainer:
             lambda leaf: jnp.zeros((config.insert_block, *leaf.shape[1:]), leaf.dtype),
             ts.buffer.data,
         )
-        (ts, staged), out = jax.lax.scan(
-            one_step, (ts, staged), jnp.arange(config.insert_block)
-        )
+        (ts, staged), out = jax.lax.scan(one_step, (ts, staged), jnp.arange(config.insert_block))
         return ts.replace(buffer=replay.add_block(ts.buffer, staged)), out
 
     def evaluate(actor_params: Any, key: jax.Array) -> dict[str, jax.Array]:
