@@ -64,6 +64,7 @@ def plot_task(task: str, out: str | Path, path: str | Path | None = None) -> Pat
         xlabel="env steps",
         ylabel="episodes ended by a violation",
     )
+    ax_vio.set_ylim(bottom=0, top=max(1.0, ax_vio.get_ylim()[1]))
     for ax in (ax_ret, ax_vio):
         ax.grid(alpha=0.3)
         ax.ticklabel_format(axis="x", style="sci", scilimits=(0, 0))
