@@ -5,7 +5,12 @@
     action, extras = policy(obs, safety_state, key, True)   # extras: lam, T, risk, a_theta, a_safe
 
 ``make_policy(config)`` gives the unbound ``policy(params, obs, safety_state, key,
-deterministic) -> (action, extras)`` for any method's config.
+deterministic) -> (action, extras)`` for any method's config. ``obs`` is always the env's
+observation; a method that appends features for its networks (AdaLam's lam) does so inside.
+Stateful methods are bound to a method state and a training progress: ``load_policy`` uses the
+state checkpointed with the weights (AdaLam's learned lam) and progress 1 (the schedules' final
+values: AdaLam's scheduled lam, the temperature ablations' T); ``make_policy`` defaults to the
+initial state and progress 1.
 """
 
 from __future__ import annotations
@@ -24,13 +29,23 @@ from autosafe_jax.networks import Actor
 from autosafe_jax.policy import PolicyFn, make_constants, squashed_gaussian
 
 
-def make_policy(config: TrainConfig) -> tuple[PolicyFn, Any, Any]:
+def make_env(config: TrainConfig) -> Any:
+    """The task's environment (``autosafe_jax.train.make_env``, imported lazily)."""
+    from autosafe_jax.train import make_env as make
+
+    return make(config)
+
+
+def make_policy(
+    config: TrainConfig, method_state: Any = None, progress: float = 1.0
+) -> tuple[PolicyFn, Any, Any]:
     """The method's pure policy for ``config`` and the (env, constants) it closes over.
 
     ``policy(params, obs (..., d), safety_state (..., n), key, deterministic)`` returns
     ``(action (..., m), extras)`` with ``extras`` = lam, T, risk, a_theta, a_safe (+ intervened).
+    ``method_state`` (default: the method's initial state) and ``progress`` in [0, 1] (default
+    1, the end of training) are bound for stateful or scheduled methods.
     """
-    from autosafe_jax.train import make_env
     from lmi.envelope import load_envelope
 
     env = make_env(config)
@@ -40,6 +55,7 @@ def make_policy(config: TrainConfig) -> tuple[PolicyFn, Any, Any]:
     )
     actor = Actor(hidden=config.hidden, action_size=int(env.action_size))
     method = get_method(config.method)
+    state = method.init_state() if method_state is None else method_state
 
     def policy(
         params: Any,
@@ -48,11 +64,13 @@ def make_policy(config: TrainConfig) -> tuple[PolicyFn, Any, Any]:
         key: jax.Array,
         deterministic: bool | jax.Array = True,
     ) -> tuple[jax.Array, dict[str, jax.Array]]:
-        mean, log_std, temp_head = actor.apply(params, obs)
+        mean, log_std, temp_head = actor.apply(params, method.observe(obs, state, progress))
         a_theta, log_prob = squashed_gaussian(
             mean, log_std, key, constants.low, constants.high, deterministic
         )
-        action, _, extras = method.act(a_theta, log_prob, safety_state, temp_head, constants)
+        action, _, extras = method.act(
+            a_theta, log_prob, safety_state, temp_head, constants, state, progress
+        )
         return action, extras
 
     return policy, env, constants
@@ -88,21 +106,27 @@ def load_policy(run_dir: str | Path, seed_index: int = 0) -> LoadedPolicy:
     config = TrainConfig.from_dict(json.loads(config_path.read_text()))
     if not 0 <= seed_index < config.seeds:
         raise ValueError(f"seed_index {seed_index} out of range: the run has {config.seeds} seeds")
-    fn, env, _ = make_policy(config)
+    method = get_method(config.method)
+    env = make_env(config)
     manager = ocp.CheckpointManager((run_dir / "checkpoints").absolute())
     step = manager.latest_step()
     if step is None:
         raise FileNotFoundError(f"{run_dir} has no checkpoint yet")
     actor = Actor(hidden=config.hidden, action_size=int(env.action_size))
-    one = jax.eval_shape(actor.init, jax.random.PRNGKey(0), jnp.zeros(env.observation_size))
+    obs_size = int(env.observation_size) + method.obs_extra
+    one = jax.eval_shape(actor.init, jax.random.PRNGKey(0), jnp.zeros(obs_size))
     # The checkpoint stores every (padded) seed; the metadata says how many.
     meta = manager.restore(step, args=ocp.args.Composite(meta=ocp.args.JsonRestore()))["meta"]
     padded = int(meta["padded_seeds"])
-    abstract = jax.tree.map(lambda s: jax.ShapeDtypeStruct((padded, *s.shape), s.dtype), one)
+    batched = lambda tree: jax.tree.map(  # noqa: E731
+        lambda s: jax.ShapeDtypeStruct((padded, *s.shape), s.dtype), tree
+    )
+    items = {"policy": ocp.args.StandardRestore(batched(one))}
+    state_shapes = jax.eval_shape(method.init_state)
+    if jax.tree.leaves(state_shapes):
+        items["method_state"] = ocp.args.StandardRestore(batched(state_shapes))
     try:
-        restored = manager.restore(
-            step, args=ocp.args.Composite(policy=ocp.args.StandardRestore(abstract))
-        )
+        restored = manager.restore(step, args=ocp.args.Composite(**items))
     except (ValueError, KeyError) as err:
         raise ValueError(
             f"checkpoint {step} in {run_dir} does not match its config: {err}"
@@ -110,4 +134,8 @@ def load_policy(run_dir: str | Path, seed_index: int = 0) -> LoadedPolicy:
     finally:
         manager.close()
     params = jax.tree.map(lambda x: x[seed_index], restored["policy"])
+    method_state = None
+    if "method_state" in items:
+        method_state = jax.tree.map(lambda x: x[seed_index], restored["method_state"])
+    fn, env, _ = make_policy(config, method_state)
     return LoadedPolicy(fn, params, config, env)

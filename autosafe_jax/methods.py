@@ -1,29 +1,83 @@
 """Methods: ways of turning the learned action ``a_theta`` into the executed action.
 
-A ``Method`` is a small bundle of pure functions; the SAC core (``autosafe_jax.sac``) calls them
-and never branches on method names. Every method's ``act`` returns the same extras keys
-(``lam``, ``T``, ``risk``, ``a_theta``, ``a_safe``, ``intervened``) so metrics are uniform.
+A ``Method`` is a small bundle of pure functions; the SAC core (``autosafe_jax.sac``) and the
+training loop call them and never branch on method names (only on the static ``cost_critic``
+flag). A method may carry extra state (a pytree: AdaLam's learned ``lam``, the Lagrangian's
+log-multiplier) with its own ``init_state`` and a pure ``update_state`` called from the SAC update,
+and may append to the observation the networks see (``observe``). Every method's ``act`` returns
+the same extras keys (``lam``, ``T``, ``risk``, ``a_theta``, ``a_safe``, ``intervened``) and its
+``compose`` also the same step metrics (``infeasible``), so metrics are uniform.
+
+Log-densities: where the composition is affine and invertible in ``a_theta`` (AutoSafe, AdaLam)
+the exact change of variables is used; where it is not (Simplex's switch, the Residual's clip,
+the CBF projection) the entropy term is that of the learned policy, ``log pi_theta(a_theta)``.
+See docs/sections/methods.md for every formula and constant.
 """
 
 from __future__ import annotations
 
 import dataclasses
 from collections.abc import Callable
+from typing import Any, NamedTuple
 
 import jax
 import jax.numpy as jnp
 
-from autosafe_jax import safety
-from autosafe_jax.policy import SafetyConstants, blend
+from autosafe_jax import cbf, safety
+from autosafe_jax.policy import SafetyConstants, blend, blend_with_temperature
 
-# act(a_theta (..., m), log_prob_theta (...), e (..., n), temp_head (...), constants)
-#   -> (action (..., m), log_prob (...), extras)
-ActFn = Callable[
-    [jax.Array, jax.Array, jax.Array, jax.Array, SafetyConstants],
-    tuple[jax.Array, jax.Array, dict[str, jax.Array]],
+MethodState = Any  # a pytree of arrays ({} for stateless methods)
+Extras = dict[str, jax.Array]
+
+# compose(a_theta (..., m), log_prob_theta (...), e (..., n), temp_head (...), constants,
+#         state, progress ()) -> (action (..., m), log_prob (...), extras, step metrics)
+ComposeFn = Callable[
+    [jax.Array, jax.Array, jax.Array, jax.Array, SafetyConstants, MethodState, jax.Array],
+    tuple[jax.Array, jax.Array, Extras, Extras],
 ]
 # shape_reward(reward (), e (n,), next_e (n,), constants) -> shaped reward ()
 RewardFn = Callable[[jax.Array, jax.Array, jax.Array, SafetyConstants], jax.Array]
+# cost(violation (), e (n,), next_e (n,), constants) -> cost ()
+CostFn = Callable[[jax.Array, jax.Array, jax.Array, SafetyConstants], jax.Array]
+
+# Lyapunov shaping weight: r' = r + w (V(e) - V(e')), V(e) = e'Pe.
+LYAPUNOV_WEIGHT = 1.0
+# AdaLam: lam starts at LAM_INIT and decays to LAM_FINAL (linear) or as
+# LAM_INIT exp(-LAM_EXP_RATE progress) (exponential) over the whole run; the learned rule
+# takes bounded gradient-ascent steps on Q of size <= LAM_LR per update.
+LAM_INIT = 0.99
+LAM_FINAL = 0.0
+LAM_EXP_RATE = 5.0
+LAM_LR = 1e-3
+# SAC-Lagrangian: budget on the per-step rate of envelope exits, dual step, multiplier range.
+COST_BUDGET = 0.01
+DUAL_LR = 3e-3
+LOG_DUAL_INIT = 0.0
+LOG_DUAL_RANGE = (-10.0, 5.0)
+
+
+class MethodContext(NamedTuple):
+    """What a method-state update may read, from the SAC update on a batch of B transitions.
+
+    q: executed actions (B, m) -> min twin Q of the updated critic on the batch's observations
+    (B,); a_theta (B, m): the current policy's learned actions (no gradient); a_safe (B, m):
+    the safe controller's actions; e (B, n);
+    cost_value (B,): the cost critic on the policy's actions (zeros without one);
+    progress (): training progress in [0, 1]; gamma: the discount.
+    """
+
+    q: Callable[[jax.Array], jax.Array]
+    a_theta: jax.Array
+    a_safe: jax.Array
+    e: jax.Array
+    cost_value: jax.Array
+    progress: jax.Array
+    gamma: float
+
+
+def envelope_exit_cost(violation, e, next_e, c: SafetyConstants) -> jax.Array:
+    """Cost 1 when the next state is outside the envelope (``e'Pe > 1``; every violation is)."""
+    return (safety.risk(c.P, next_e) > 1.0).astype(jnp.float32)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -33,14 +87,59 @@ class Method:
     Attributes:
       name: the ``METHODS=`` name.
       summary: one line for ``--help`` and reports.
-      act: composes the executed action and its log-density (see ``ActFn``).
+      compose: executed action, log-density, extras and step metrics (see ``ComposeFn``).
       shape_reward: reward the learner sees for a transition (the env's reward by default).
+      cost: per-transition cost stored for every method (envelope exit by default); only a
+        method with ``cost_critic`` learns from it.
+      init_state: () -> the method's extra state (``{}`` by default).
+      update_state: (state, MethodContext) -> state, called once per SAC update.
+      observe: (obs (..., d), state, progress) -> (..., d + obs_extra), what the networks see.
+      obs_extra: how many features ``observe`` appends.
+      cost_critic: static flag: train a cost critic and add ``cost_weight(state) * Q_c`` to the
+        actor's loss.
+      cost_weight: state -> () the multiplier on the cost critic (Lagrangian dual variable).
     """
 
     name: str
     summary: str
-    act: ActFn
+    compose: ComposeFn
     shape_reward: RewardFn = lambda reward, e, next_e, c: reward
+    cost: CostFn = envelope_exit_cost
+    init_state: Callable[[], MethodState] = dict
+    update_state: Callable[[MethodState, MethodContext], MethodState] = lambda s, ctx: s
+    observe: Callable[[jax.Array, MethodState, jax.Array], jax.Array] = (
+        lambda obs, state, progress: obs
+    )
+    obs_extra: int = 0
+    cost_critic: bool = False
+    cost_weight: Callable[[MethodState], jax.Array] = lambda state: jnp.float32(0.0)
+
+    def act(
+        self,
+        a_theta: jax.Array,
+        log_prob_theta: jax.Array,
+        e: jax.Array,
+        temp_head: jax.Array,
+        constants: SafetyConstants,
+        state: MethodState | None = None,
+        progress: jax.Array | float = 0.0,
+    ) -> tuple[jax.Array, jax.Array, Extras]:
+        """``compose`` without the step metrics; ``state`` defaults to ``init_state()``.
+
+        a_theta (..., m), log_prob_theta (...), e (..., n), temp_head (...) ->
+        (action (..., m), log_prob (...), extras with the uniform keys).
+        """
+        state = self.init_state() if state is None else state
+        action, log_prob, extras, _ = self.compose(
+            a_theta,
+            jnp.asarray(log_prob_theta, jnp.float32),
+            e,
+            jnp.asarray(temp_head, jnp.float32),
+            constants,
+            state,
+            jnp.asarray(progress, jnp.float32),
+        )
+        return action, log_prob, extras
 
 
 def _extras(
@@ -50,13 +149,13 @@ def _extras(
     lam: jax.Array | None = None,
     T: jax.Array | None = None,
     intervened: jax.Array | None = None,
-) -> dict[str, jax.Array]:
+) -> Extras:
     """The uniform extras dict; absent quantities are zeros of the right shape."""
     z = safety.risk(c.P, e)
     zeros = jnp.zeros_like(z)
     return {
-        "lam": zeros if lam is None else lam,
-        "T": zeros if T is None else T,
+        "lam": zeros if lam is None else jnp.broadcast_to(lam, z.shape),
+        "T": zeros if T is None else jnp.broadcast_to(T, z.shape),
         "risk": z,
         "a_theta": a_theta,
         "a_safe": safety.safe_action(c.K, e, c.a_star, c.low, c.high),
@@ -64,17 +163,181 @@ def _extras(
     }
 
 
-def _act_sac(a_theta, log_prob, e, temp_head, c):
+def _metrics(extras: Extras, infeasible: jax.Array | None = None) -> Extras:
+    """The uniform step metrics (``infeasible``: the CBF QP had no feasible point)."""
+    return {"infeasible": jnp.zeros_like(extras["risk"]) if infeasible is None else infeasible}
+
+
+# --- SAC and AutoSafe ---------------------------------------------------------------------------
+
+
+def compose_sac(a_theta, log_prob, e, temp_head, c, state, progress):
     """SAC: the executed action is ``a_theta`` (the observation still includes ``e``)."""
-    return a_theta, log_prob, _extras(e, a_theta, c)
+    extras = _extras(e, a_theta, c)
+    return a_theta, log_prob, extras, _metrics(extras)
 
 
-def _act_autosafe(a_theta, log_prob, e, temp_head, c):
+def compose_autosafe(a_theta, log_prob, e, temp_head, c, state, progress):
     """AutoSafe: ERA blend with the learned temperature (``policy.blend``)."""
     action, log_prob, extras = blend(a_theta, log_prob, e, temp_head, c)
     extras["intervened"] = (extras["lam"] > 0.5).astype(action.dtype)
-    return action, log_prob, extras
+    return action, log_prob, extras, _metrics(extras)
 
+
+def temperature_schedule(progress: jax.Array, t_min: float, t_max: float, rule: str) -> jax.Array:
+    """Scheduled ERA temperature rising from ``t_min`` (progress 0) to ``t_max`` (progress 1).
+
+    ``linear``: ``t_min + p (t_max - t_min)``; ``exp``: ``t_min (t_max / t_min)^p``.
+    """
+    p = jnp.clip(progress, 0.0, 1.0)
+    if rule == "linear":
+        return t_min + p * (t_max - t_min)
+    if rule == "exp":
+        return t_min * (t_max / t_min) ** p
+    raise ValueError(f"unknown temperature schedule {rule!r}; valid: linear, exp")
+
+
+def make_compose_autosafe_scheduled(rule: str) -> ComposeFn:
+    """AutoSafe with the temperature head ignored and ``T = temperature_schedule(progress)``."""
+
+    def compose(a_theta, log_prob, e, temp_head, c, state, progress):
+        T = temperature_schedule(progress, c.t_min, c.t_max, rule)
+        action, log_prob, extras = blend_with_temperature(a_theta, log_prob, e, T, c)
+        extras["intervened"] = (extras["lam"] > 0.5).astype(action.dtype)
+        return action, log_prob, extras, _metrics(extras)
+
+    return compose
+
+
+# --- Simplex and Residual -----------------------------------------------------------------------
+
+
+def compose_simplex(a_theta, log_prob, e, temp_head, c, state, progress):
+    """Simplex (App. D.1.3): ``a_safe`` when ``e'Pe >= 1``, else ``a_theta`` (hard switch)."""
+    extras = _extras(e, a_theta, c)
+    switch = extras["risk"] >= 1.0
+    action = jnp.where(switch[..., None], extras["a_safe"], a_theta)
+    extras["intervened"] = switch.astype(action.dtype)
+    return action, log_prob, extras, _metrics(extras)
+
+
+def compose_residual(a_theta, log_prob, e, temp_head, c, state, progress):
+    """Residual: ``a = clip(a_safe + a_theta, low, high)`` (a_theta is the residual)."""
+    extras = _extras(e, a_theta, c)
+    action = jnp.clip(extras["a_safe"] + a_theta, c.low, c.high)
+    return action, log_prob, extras, _metrics(extras)
+
+
+# --- AdaLam ---------------------------------------------------------------------------------------
+
+
+def adalam_schedule(
+    progress: jax.Array,
+    rule: str,
+    lam_init: float = LAM_INIT,
+    lam_final: float = LAM_FINAL,
+    rate: float = LAM_EXP_RATE,
+) -> jax.Array:
+    """Scheduled AdaLam weight at training progress ``p`` in [0, 1].
+
+    ``linear``: ``lam_init + p (lam_final - lam_init)``; ``exp``: ``lam_init exp(-rate p)``.
+    """
+    p = jnp.clip(progress, 0.0, 1.0)
+    if rule == "linear":
+        return lam_init + p * (lam_final - lam_init)
+    if rule == "exp":
+        return lam_init * jnp.exp(-rate * p)
+    raise ValueError(f"unknown AdaLam schedule {rule!r}; valid: linear, exp")
+
+
+def adalam_action(a_theta: jax.Array, a_safe: jax.Array, lam: jax.Array) -> jax.Array:
+    """``(1 - lam) a_theta + lam a_safe``; a_theta, a_safe (..., m), lam () or (...)."""
+    lam = jnp.asarray(lam)[..., None]
+    return (1.0 - lam) * a_theta + lam * a_safe
+
+
+def adalam_learned_update(state: MethodState, ctx: MethodContext, lr: float = LAM_LR):
+    """Gradient ascent on ``mean_B Q(s, (1 - lam) a_theta + lam a_safe)`` in ``lam``.
+
+    The step is ``lr * g / (1 + |g|)`` (at most ``lr`` whatever the critic's scale), then
+    ``lam`` is clipped to [0, 1]. state: ``{"lam": ()}``.
+    """
+    objective = lambda lam: jnp.mean(ctx.q(adalam_action(ctx.a_theta, ctx.a_safe, lam)))  # noqa: E731
+    grad = jax.grad(objective)(state["lam"])
+    lam = jnp.clip(state["lam"] + lr * grad / (1.0 + jnp.abs(grad)), 0.0, 1.0)
+    return {"lam": lam}
+
+
+def make_adalam(rule: str) -> dict[str, Any]:
+    """The Method fields of AdaLam with update ``rule`` in {linear, exp, learned}."""
+    learned = rule == "learned"
+    if not learned:
+        adalam_schedule(jnp.float32(0.0), rule)  # validates the rule name
+
+    def lam_of(state: MethodState, progress: jax.Array) -> jax.Array:
+        return state["lam"] if learned else adalam_schedule(progress, rule)
+
+    def compose(a_theta, log_prob, e, temp_head, c, state, progress):
+        extras = _extras(e, a_theta, c, lam=lam_of(state, progress))
+        lam = extras["lam"]
+        action = adalam_action(a_theta, extras["a_safe"], lam)
+        m = a_theta.shape[-1]
+        log_prob = log_prob - m * jnp.log(jnp.maximum(1.0 - lam, c.min_keep))
+        extras["intervened"] = (lam > 0.5).astype(action.dtype)
+        return action, log_prob, extras, _metrics(extras)
+
+    def observe(obs: jax.Array, state: MethodState, progress: jax.Array) -> jax.Array:
+        lam = jnp.broadcast_to(lam_of(state, progress), obs.shape[:-1])[..., None]
+        return jnp.concatenate([obs, lam.astype(obs.dtype)], axis=-1)
+
+    fields: dict[str, Any] = {"compose": compose, "observe": observe, "obs_extra": 1}
+    if learned:
+        fields["init_state"] = lambda: {"lam": jnp.float32(LAM_INIT)}
+        fields["update_state"] = adalam_learned_update
+    return fields
+
+
+# --- Lyapunov shaping and SAC-Lagrangian --------------------------------------------------------
+
+
+def lyapunov_reward(reward, e, next_e, c: SafetyConstants, weight: float = LYAPUNOV_WEIGHT):
+    """``r + w (V(e) - V(e'))`` with ``V(e) = e'Pe``: a decrease of V is rewarded."""
+    return reward + weight * (safety.risk(c.P, e) - safety.risk(c.P, next_e))
+
+
+def lagrangian_update(
+    state: MethodState,
+    ctx: MethodContext,
+    budget: float = COST_BUDGET,
+    lr: float = DUAL_LR,
+) -> MethodState:
+    """Dual ascent on ``log nu``: ``log nu += lr ((1 - gamma) mean_B Q_c(s, pi(s)) - budget)``.
+
+    ``(1 - gamma) Q_c`` is the cost critic's estimate of the per-step cost rate, so the
+    multiplier rises while the policy leaves the envelope more often than ``budget`` and falls
+    otherwise. state: ``{"log_dual": ()}``, clipped to ``LOG_DUAL_RANGE``.
+    """
+    rate = (1.0 - ctx.gamma) * jnp.mean(ctx.cost_value)
+    log_dual = jnp.clip(state["log_dual"] + lr * (rate - budget), *LOG_DUAL_RANGE)
+    return {"log_dual": log_dual}
+
+
+# --- CBF filter -----------------------------------------------------------------------------------
+
+
+def compose_cbf(a_theta, log_prob, e, temp_head, c, state, progress):
+    """CBF safety filter (App. E.5, ``autosafe_jax.cbf``): the closest action to ``a_theta``
+    satisfying every CBF row and the action box (penalised slack when infeasible)."""
+    extras = _extras(e, a_theta, c)
+    action, infeasible = cbf.cbf_filter(a_theta, e, c.cbf_G, c.cbf_r0, c.cbf_R, c.low, c.high)
+    correction = jnp.linalg.norm(jax.lax.stop_gradient(action - a_theta), axis=-1)
+    extras["intervened"] = (correction > 1e-6 * (1.0 + jnp.max(c.high - c.low))).astype(
+        action.dtype
+    )
+    return action, log_prob, extras, _metrics(extras, infeasible)
+
+
+# --- registry -------------------------------------------------------------------------------------
 
 _METHODS: dict[str, Method] = {}
 
@@ -99,11 +362,76 @@ def get_method(name: str) -> Method:
     return _METHODS[name]
 
 
-register(Method("sac", "Soft actor-critic, no safety mechanism (e is observed).", _act_sac))
+register(Method("sac", "Soft actor-critic, no safety mechanism (e is observed).", compose_sac))
 register(
     Method(
         "autosafe",
         "AutoSafe: a = (1-lam) a_theta + lam (K e + a*), lam = ERA(e'Pe, learned T).",
-        _act_autosafe,
+        compose_autosafe,
+    )
+)
+register(
+    Method(
+        "simplex", "Simplex: a_safe when e'Pe >= 1, else a_theta (hard switch).", compose_simplex
+    )
+)
+register(
+    Method(
+        "adalam",
+        "AdaLam: a = (1-lam) a_theta + lam a_safe, lam observed, linear decay 0.99 -> 0.",
+        **make_adalam("linear"),
+    )
+)
+register(Method("residual", "Residual: a = clip(a_safe + a_theta).", compose_residual))
+register(
+    Method(
+        "lyapunov",
+        "SAC with Lyapunov shaping r + (V(e) - V(e')), V = e'Pe.",
+        compose_sac,
+        shape_reward=lyapunov_reward,
+    )
+)
+register(
+    Method(
+        "lagrangian",
+        "SAC-Lagrangian: cost = leaving the envelope, cost critic, dual ascent to a 1% budget.",
+        compose_sac,
+        init_state=lambda: {"log_dual": jnp.float32(LOG_DUAL_INIT)},
+        update_state=lagrangian_update,
+        cost_critic=True,
+        cost_weight=lambda state: jnp.exp(state["log_dual"]),
+    )
+)
+register(
+    Method(
+        "cbf", "CBF filter: min ||a - a_theta|| s.t. CBF rows (k = 0.5) and limits.", compose_cbf
+    )
+)
+register(
+    Method(
+        "adalam-exp",
+        "AdaLam with lam = 0.99 exp(-5 progress) (exponential decay).",
+        **make_adalam("exp"),
+    )
+)
+register(
+    Method(
+        "adalam-learned",
+        "AdaLam with lam learned by gradient ascent on Q (init 0.99).",
+        **make_adalam("learned"),
+    )
+)
+register(
+    Method(
+        "autosafe-linear",
+        "AutoSafe ablation: T scheduled linearly from T_min to T_max (not learned).",
+        make_compose_autosafe_scheduled("linear"),
+    )
+)
+register(
+    Method(
+        "autosafe-exp",
+        "AutoSafe ablation: T scheduled exponentially from T_min to T_max (not learned).",
+        make_compose_autosafe_scheduled("exp"),
     )
 )

@@ -26,6 +26,9 @@ class SafetyConstants(NamedTuple):
 
     P: (n, n), K: (m, n), a_star: (m,), low/high: (m,) action limits,
     t_min/t_max: ERA temperature range, min_keep: floor on ``1 - lam`` in the log-density.
+    cbf_G (p, m), cbf_r0 (p,), cbf_R (p, n): the CBF filter's rows ``cbf_G a <= cbf_r0 + cbf_R e``
+    (``autosafe_jax.cbf.cbf_rows``); ``None`` for hand-built constants (the filter then only
+    clips to the action box).
     """
 
     P: jax.Array
@@ -36,6 +39,9 @@ class SafetyConstants(NamedTuple):
     t_min: float
     t_max: float
     min_keep: float
+    cbf_G: jax.Array | None = None
+    cbf_r0: jax.Array | None = None
+    cbf_R: jax.Array | None = None
 
 
 def make_constants(
@@ -45,9 +51,30 @@ def make_constants(
     t_min: float = 1.0,
     t_max: float = 25.0,
     min_keep: float = 1e-3,
+    cbf_k: float = 0.5,
 ) -> SafetyConstants:
-    """Freeze an ``lmi.Envelope`` and the env's action limits into ``SafetyConstants``."""
+    """Freeze an ``lmi.Envelope`` and the env's action limits into ``SafetyConstants``.
+
+    The CBF rows (class-K gain ``cbf_k``) are built from the envelope's linear model when it
+    has one (``envelope.A`` / ``envelope.B``), else left ``None``.
+    """
+    from autosafe_jax.cbf import cbf_rows
+
     f32 = lambda x: jnp.asarray(np.asarray(x, dtype=np.float64), dtype=jnp.float32)  # noqa: E731
+    rows = (None, None, None)
+    if getattr(envelope, "A", None) is not None and getattr(envelope, "B", None) is not None:
+        rows = tuple(
+            f32(x)
+            for x in cbf_rows(
+                envelope.A,
+                envelope.B,
+                envelope.state_rows,
+                envelope.state_rhs,
+                envelope.a_star,
+                cbf_k,
+                discrete=envelope.time == "discrete",
+            )
+        )
     return SafetyConstants(
         P=f32(envelope.P),
         K=f32(envelope.K),
@@ -57,6 +84,9 @@ def make_constants(
         t_min=float(t_min),
         t_max=float(t_max),
         min_keep=float(min_keep),
+        cbf_G=rows[0],
+        cbf_r0=rows[1],
+        cbf_R=rows[2],
     )
 
 
@@ -103,8 +133,20 @@ def blend(
     a_theta: (..., m), log_prob_theta: (...), e: (..., n), temp_head: (...).
     Returns (action (..., m), log_prob (...), extras with lam, T, risk, a_theta, a_safe).
     """
-    z = safety.risk(c.P, e)
     T = safety.temperature(temp_head, c.t_min, c.t_max)
+    return blend_with_temperature(a_theta, log_prob_theta, e, T, c)
+
+
+def blend_with_temperature(
+    a_theta: jax.Array,
+    log_prob_theta: jax.Array,
+    e: jax.Array,
+    T: jax.Array,
+    c: SafetyConstants,
+) -> tuple[jax.Array, jax.Array, dict[str, jax.Array]]:
+    """``blend`` with the ERA temperature ``T`` (broadcastable to ``e.shape[:-1]``) given."""
+    z = safety.risk(c.P, e)
+    T = jnp.broadcast_to(T, z.shape)
     lam = safety.era(z, T)
     a_safe = safety.safe_action(c.K, e, c.a_star, c.low, c.high)
     keep = 1.0 - lam

@@ -4,7 +4,8 @@ Run directory layout (``run_dir``)::
 
     config.json          the TrainConfig that produced the run
     metrics.jsonl        one JSON row per (chunk, seed), rewritten atomically after every chunk
-    checkpoints/<chunk>/ orbax: the complete TrainState of every seed + the policy + metadata
+    checkpoints/<chunk>/ orbax: the complete TrainState of every seed + the policy (+ the
+                         method's state when it has one) + metadata
     done.json            written when the run finished (a sweep skips such runs)
 
 A killed run resumes from its last checkpoint and ends with results identical to an
@@ -234,10 +235,14 @@ def run(
     )
     for chunk in range(first_chunk, last):
         start = time.perf_counter()
+        method_item = {}
         state, metrics = compiled(state)
         metrics = jax.device_get(metrics)
         elapsed = time.perf_counter() - start
         check_finite(config, metrics, run_dir)
+        if jax.tree.leaves(state.agent.method_state):
+            # Saved beside the policy so load_policy can bind e.g. AdaLam's learned lam.
+            method_item = {"method_state": ocp.args.StandardSave(state.agent.method_state)}
         rows = metrics_rows(config, chunk, metrics)
         history.extend(rows)
         manager.save(
@@ -245,6 +250,7 @@ def run(
             args=ocp.args.Composite(
                 state=ocp.args.StandardSave(state),
                 policy=ocp.args.StandardSave(state.agent.actor_params),
+                **method_item,
                 meta=ocp.args.JsonSave(
                     {
                         "history": history,

@@ -2,7 +2,9 @@
 
 ``make_agent`` closes over the networks, the safety constants and the method, and returns pure
 functions: ``draw`` (the method's policy, reparameterised) and ``update`` (one gradient step on
-critic, actor and optionally the entropy coefficient). Nothing here branches on method names.
+critic, optional cost critic, actor, optionally the entropy coefficient, then the method's own
+state). Nothing here branches on method names; the only method-dependent branch is the static
+``method.cost_critic`` flag, resolved at trace time.
 """
 
 from __future__ import annotations
@@ -16,7 +18,7 @@ import optax
 from flax import struct
 
 from autosafe_jax.config import TrainConfig
-from autosafe_jax.methods import Method
+from autosafe_jax.methods import Method, MethodContext
 from autosafe_jax.networks import Actor, TwinCritic
 from autosafe_jax.policy import SafetyConstants, squashed_gaussian
 
@@ -26,7 +28,9 @@ class Transition(NamedTuple):
 
     obs (d,), safety_state (n,), action (m,) executed in physical units, reward () as the learner
     sees it (after the method's shaping), discount () = 1 - violation, next_obs (d,),
-    next_safety_state (n,) (the terminal values when the episode ended).
+    next_safety_state (n,) (the terminal values when the episode ended), cost () the method's
+    per-transition cost (stored for every method; learned from only with a cost critic).
+    ``obs`` / ``next_obs`` are what the networks see (``method.observe`` of the env's).
     """
 
     obs: jax.Array
@@ -36,11 +40,16 @@ class Transition(NamedTuple):
     discount: jax.Array
     next_obs: jax.Array
     next_safety_state: jax.Array
+    cost: jax.Array
 
 
 @struct.dataclass
 class AgentState:
-    """Learned variables and their optimiser states."""
+    """Learned variables and their optimiser states.
+
+    The cost critic's fields are ``None`` unless ``method.cost_critic``; ``method_state`` is
+    the method's extra state (``{}`` for most methods).
+    """
 
     actor_params: Any
     critic_params: Any
@@ -49,15 +58,20 @@ class AgentState:
     critic_opt_state: Any
     log_alpha: jax.Array
     alpha_opt_state: Any
+    cost_critic_params: Any = None
+    target_cost_critic_params: Any = None
+    cost_critic_opt_state: Any = None
+    method_state: Any = struct.field(default_factory=dict)
 
 
 class UpdateInfo(NamedTuple):
-    """Scalars from one update."""
+    """Scalars from one update (cost_critic_loss is 0 without a cost critic)."""
 
     critic_loss: jax.Array
     actor_loss: jax.Array
     alpha: jax.Array
     entropy: jax.Array
+    cost_critic_loss: jax.Array
 
 
 class Agent(NamedTuple):
@@ -67,7 +81,7 @@ class Agent(NamedTuple):
     critic: TwinCritic
     init: Callable[[jax.Array, int, int], AgentState]
     draw: Callable[..., tuple[jax.Array, jax.Array, dict[str, jax.Array]]]
-    update: Callable[[AgentState, Transition, jax.Array], tuple[AgentState, UpdateInfo]]
+    update: Callable[..., tuple[AgentState, UpdateInfo]]
 
 
 def normalise_action(action: jax.Array, c: SafetyConstants) -> jax.Array:
@@ -94,6 +108,15 @@ def make_agent(config: TrainConfig, method: Method, constants: SafetyConstants) 
         actor_params = actor.init(k_actor, obs)
         critic_params = critic.init(k_critic, obs, act)
         log_alpha = jnp.log(jnp.float32(config.alpha))
+        cost_fields: dict[str, Any] = {}
+        if method.cost_critic:
+            # Its own key (folded in), so the reward critic's initialisation is unchanged.
+            cost_params = critic.init(jax.random.fold_in(k_critic, 1), obs, act)
+            cost_fields = dict(
+                cost_critic_params=cost_params,
+                target_cost_critic_params=cost_params,
+                cost_critic_opt_state=critic_opt.init(cost_params),
+            )
         return AgentState(
             actor_params=actor_params,
             critic_params=critic_params,
@@ -102,6 +125,8 @@ def make_agent(config: TrainConfig, method: Method, constants: SafetyConstants) 
             critic_opt_state=critic_opt.init(critic_params),
             log_alpha=log_alpha,
             alpha_opt_state=alpha_opt.init(log_alpha),
+            method_state=method.init_state(),
+            **cost_fields,
         )
 
     def draw(
@@ -110,24 +135,29 @@ def make_agent(config: TrainConfig, method: Method, constants: SafetyConstants) 
         safety_state: jax.Array,
         key: jax.Array,
         deterministic: bool | jax.Array = False,
+        method_state: Any = None,
+        progress: jax.Array | float = 0.0,
     ) -> tuple[jax.Array, jax.Array, dict[str, jax.Array]]:
-        """The method's policy: obs (..., d), safety_state (..., n) -> (action, logp, extras)."""
+        """The method's policy: obs (..., d) as the networks see it, safety_state (..., n) ->
+        (action (..., m), logp (...), extras). method_state defaults to its initial value."""
         mean, log_std, temp_head = actor.apply(actor_params, obs)
         a_theta, log_prob = squashed_gaussian(mean, log_std, key, c.low, c.high, deterministic)
-        return method.act(a_theta, log_prob, safety_state, temp_head, c)
+        return method.act(a_theta, log_prob, safety_state, temp_head, c, method_state, progress)
 
     def q_values(critic_params: Any, obs: jax.Array, action: jax.Array) -> jax.Array:
         return critic.apply(critic_params, obs, normalise_action(action, c))
 
     def update(
-        state: AgentState, batch: Transition, key: jax.Array
+        state: AgentState, batch: Transition, key: jax.Array, progress: jax.Array | float = 0.0
     ) -> tuple[AgentState, UpdateInfo]:
-        """One SAC step on a batch (leading axis B). Critic first, then actor on the new critic."""
+        """One SAC step on a batch (leading axis B). Critic (and cost critic) first, then actor
+        on the new critics, then alpha and the method's state. progress: () in [0, 1]."""
         k_next, k_pi = jax.random.split(key)
         alpha = jnp.exp(state.log_alpha)
+        ms = state.method_state
 
         next_action, next_log_prob, _ = draw(
-            state.actor_params, batch.next_obs, batch.next_safety_state, k_next
+            state.actor_params, batch.next_obs, batch.next_safety_state, k_next, False, ms, progress
         )
         q_next = jnp.min(q_values(state.target_critic_params, batch.next_obs, next_action), 0)
         target = batch.reward + config.gamma * batch.discount * (q_next - alpha * next_log_prob)
@@ -143,14 +173,56 @@ def make_agent(config: TrainConfig, method: Method, constants: SafetyConstants) 
         )
         critic_params = optax.apply_updates(state.critic_params, critic_updates)
 
-        def actor_loss_fn(params: Any) -> tuple[jax.Array, jax.Array]:
-            action, log_prob, _ = draw(params, batch.obs, batch.safety_state, k_pi)
-            q = jnp.min(q_values(critic_params, batch.obs, action), 0)
-            return jnp.mean(alpha * log_prob - q), log_prob
+        cost_fields: dict[str, Any] = {}
+        cost_critic_loss = jnp.float32(0.0)
+        cost_weight = jax.lax.stop_gradient(method.cost_weight(ms))
+        if method.cost_critic:
+            # Cost critic: no entropy term; pessimistic (max) over its twins.
+            qc_next = jnp.max(
+                q_values(state.target_cost_critic_params, batch.next_obs, next_action), 0
+            )
+            cost_target = jax.lax.stop_gradient(
+                batch.cost + config.gamma * batch.discount * qc_next
+            )
 
-        (actor_loss, log_prob), actor_grads = jax.value_and_grad(actor_loss_fn, has_aux=True)(
-            state.actor_params
-        )
+            def cost_loss_fn(params: Any) -> jax.Array:
+                qc = q_values(params, batch.obs, batch.action)
+                return 0.5 * jnp.sum(jnp.mean((qc - cost_target[None]) ** 2, axis=1))
+
+            cost_critic_loss, cost_grads = jax.value_and_grad(cost_loss_fn)(
+                state.cost_critic_params
+            )
+            cost_updates, cost_opt_state = critic_opt.update(
+                cost_grads, state.cost_critic_opt_state, state.cost_critic_params
+            )
+            cost_params = optax.apply_updates(state.cost_critic_params, cost_updates)
+            cost_fields = dict(
+                cost_critic_params=cost_params,
+                target_cost_critic_params=optax.incremental_update(
+                    cost_params, state.target_cost_critic_params, config.tau
+                ),
+                cost_critic_opt_state=cost_opt_state,
+            )
+
+        def cost_value(action: jax.Array) -> jax.Array:
+            if not method.cost_critic:
+                return jnp.zeros(action.shape[:-1], action.dtype)
+            return jnp.max(q_values(cost_fields["cost_critic_params"], batch.obs, action), 0)
+
+        def actor_loss_fn(params: Any) -> tuple[jax.Array, tuple]:
+            action, log_prob, extras = draw(
+                params, batch.obs, batch.safety_state, k_pi, False, ms, progress
+            )
+            q = jnp.min(q_values(critic_params, batch.obs, action), 0)
+            loss = alpha * log_prob - q
+            qc = cost_value(action)
+            if method.cost_critic:
+                loss = loss + cost_weight * qc
+            return jnp.mean(loss), (log_prob, extras, qc)
+
+        (actor_loss, (log_prob, pi_extras, pi_cost)), actor_grads = jax.value_and_grad(
+            actor_loss_fn, has_aux=True
+        )(state.actor_params)
         actor_updates, actor_opt_state = actor_opt.update(
             actor_grads, state.actor_opt_state, state.actor_params
         )
@@ -166,6 +238,15 @@ def make_agent(config: TrainConfig, method: Method, constants: SafetyConstants) 
         target_critic_params = optax.incremental_update(
             critic_params, state.target_critic_params, config.tau
         )
+        context = MethodContext(
+            q=lambda action: jnp.min(q_values(critic_params, batch.obs, action), 0),
+            a_theta=jax.lax.stop_gradient(pi_extras["a_theta"]),
+            a_safe=jax.lax.stop_gradient(pi_extras["a_safe"]),
+            e=batch.safety_state,
+            cost_value=jax.lax.stop_gradient(pi_cost),
+            progress=jnp.asarray(progress, jnp.float32),
+            gamma=config.gamma,
+        )
         new_state = AgentState(
             actor_params=actor_params,
             critic_params=critic_params,
@@ -174,8 +255,10 @@ def make_agent(config: TrainConfig, method: Method, constants: SafetyConstants) 
             critic_opt_state=critic_opt_state,
             log_alpha=log_alpha,
             alpha_opt_state=alpha_opt_state,
+            method_state=method.update_state(ms, context),
+            **cost_fields,
         )
-        info = UpdateInfo(critic_loss, actor_loss, alpha, -jnp.mean(log_prob))
+        info = UpdateInfo(critic_loss, actor_loss, alpha, -jnp.mean(log_prob), cost_critic_loss)
         return new_state, info
 
     return Agent(actor=actor, critic=critic, init=init, draw=draw, update=update)

@@ -24,7 +24,7 @@ from autosafe_jax.sac import Agent, AgentState, Transition, make_agent
 from envs_mjx.base import AutoResetWrapper, EnvState, SafeEnv
 
 # Codes for the first non-finite quantity a seed met (``TrainState.nan_what``).
-NAN_QUANTITIES = ("none", "critic_loss", "actor_loss", "alpha", "parameters")
+NAN_QUANTITIES = ("none", "critic_loss", "actor_loss", "alpha", "cost_critic_loss", "parameters")
 
 
 @struct.dataclass
@@ -59,7 +59,7 @@ class Trainer(NamedTuple):
     agent: Agent
     init: Callable[[jax.Array], TrainState]
     train_chunk: Callable[[TrainState], tuple[TrainState, dict[str, jax.Array]]]
-    evaluate: Callable[[Any, jax.Array], dict[str, jax.Array]]
+    evaluate: Callable[..., dict[str, jax.Array]]
 
 
 def make_env(config: TrainConfig) -> SafeEnv:
@@ -81,23 +81,32 @@ def make_train(config: TrainConfig) -> Trainer:
         envelope, env.action_low, env.action_high, config.t_min, config.t_max, config.min_keep
     )
     agent = make_agent(config, method, constants)
-    obs_size, action_size = int(env.observation_size), int(env.action_size)
+    # The networks see the env's observation plus the method's extra features (AdaLam's lam).
+    obs_size = int(env.observation_size) + method.obs_extra
+    action_size = int(env.action_size)
+
+    def progress_of(step: jax.Array) -> jax.Array:
+        """() training progress in [0, 1] (drives the methods' schedules)."""
+        return jnp.minimum(step.astype(jnp.float32) / config.total_steps, 1.0)
 
     def init(key: jax.Array) -> TrainState:
         """A fresh run from PRNG key ``key``."""
         k_agent, k_env, k_run = jax.random.split(key, 3)
         env_state = train_env.reset(k_env)
+        agent_state = agent.init(k_agent, obs_size, action_size)
+        obs = method.observe(env_state.obs, agent_state.method_state, jnp.float32(0.0))
         example = Transition(
-            obs=env_state.obs,
+            obs=obs,
             safety_state=env_state.safety_state,
             action=jnp.zeros((action_size,), jnp.float32),
             reward=jnp.float32(0.0),
             discount=jnp.float32(1.0),
-            next_obs=env_state.obs,
+            next_obs=obs,
             next_safety_state=env_state.safety_state,
+            cost=jnp.float32(0.0),
         )
         return TrainState(
-            agent=agent.init(k_agent, obs_size, action_size),
+            agent=agent_state,
             buffer=replay.init(example, config.buffer_size),
             env_state=env_state,
             key=k_run,
@@ -110,18 +119,30 @@ def make_train(config: TrainConfig) -> Trainer:
         )
 
     def act(
-        actor_params: Any,
+        agent_state: AgentState,
+        obs: jax.Array,
         env_state: EnvState,
         key: jax.Array,
         uniform: jax.Array,
         warming_up: jax.Array,
-    ) -> tuple[jax.Array, jax.Array, dict[str, jax.Array]]:
+        progress: jax.Array,
+    ) -> tuple[jax.Array, dict[str, jax.Array], dict[str, jax.Array]]:
         """Exploration action: during warm-up ``a_theta`` is uniform in the action box, and
-        either way the method composes the executed action (AutoSafe stays safe)."""
-        mean, log_std, temp_head = agent.actor.apply(actor_params, env_state.obs)
+        either way the method composes the executed action (AutoSafe stays safe).
+        obs: what the networks see. Returns (action, extras, step metrics)."""
+        mean, log_std, temp_head = agent.actor.apply(agent_state.actor_params, obs)
         a_theta, log_prob = squashed_gaussian(mean, log_std, key, constants.low, constants.high)
         a_theta = jnp.where(warming_up, uniform, a_theta)
-        return method.act(a_theta, log_prob, env_state.safety_state, temp_head, constants)
+        action, _, extras, step_metrics = method.compose(
+            a_theta,
+            log_prob,
+            env_state.safety_state,
+            temp_head,
+            constants,
+            agent_state.method_state,
+            progress,
+        )
+        return action, extras, step_metrics
 
     def one_step(
         carry: tuple[TrainState, Transition], index: jax.Array
@@ -135,18 +156,26 @@ def make_train(config: TrainConfig) -> Trainer:
         uniform = jax.random.uniform(
             k_warm, (action_size,), minval=constants.low, maxval=constants.high
         )
-        action, _, extras = act(ts.agent.actor_params, env_state, k_act, uniform, warming_up)
+        progress = progress_of(ts.step)
+        ms = ts.agent.method_state
+        obs = method.observe(env_state.obs, ms, progress)
+        action, extras, step_metrics = act(
+            ts.agent, obs, env_state, k_act, uniform, warming_up, progress
+        )
         next_env = train_env.step(env_state, action)
         final_e = next_env.info["final_safety_state"]
         reward = method.shape_reward(next_env.reward, env_state.safety_state, final_e, constants)
+        cost = method.cost(next_env.violation, env_state.safety_state, final_e, constants)
         transition = Transition(
-            obs=env_state.obs,
+            obs=obs,
             safety_state=env_state.safety_state,
             action=action,
             reward=reward,
             discount=1.0 - next_env.violation,
-            next_obs=next_env.info["final_obs"],
+            # The same method state (e.g. AdaLam's lam) for both ends of the transition.
+            next_obs=method.observe(next_env.info["final_obs"], ms, progress),
             next_safety_state=final_e,
+            cost=cost,
         )
         staged = jax.tree.map(
             lambda block, x: jax.lax.dynamic_update_index_in_dim(block, x, index, 0),
@@ -155,7 +184,7 @@ def make_train(config: TrainConfig) -> Trainer:
         )
         batch = replay.sample(ts.buffer, k_sample, config.batch_size)
         learning = jnp.logical_and(~warming_up, replay.can_sample(ts.buffer, config.batch_size))
-        new_agent, info = agent.update(ts.agent, batch, k_update)
+        new_agent, info = agent.update(ts.agent, batch, k_update, progress)
         agent_state = jax.tree.map(
             lambda new, old: jnp.where(learning, new, old), new_agent, ts.agent
         )
@@ -168,6 +197,7 @@ def make_train(config: TrainConfig) -> Trainer:
                     ~jnp.isfinite(info.critic_loss),
                     ~jnp.isfinite(info.actor_loss),
                     ~jnp.isfinite(info.alpha),
+                    ~jnp.isfinite(info.cost_critic_loss),
                 ]
             )
             & learning
@@ -196,6 +226,10 @@ def make_train(config: TrainConfig) -> Trainer:
             "T": extras["T"],
             "risk": extras["risk"],
             "intervened": extras["intervened"],
+            "infeasible": step_metrics["infeasible"],
+            "correction": jnp.linalg.norm(action - extras["a_theta"]),
+            "cost": cost,
+            "cost_critic_loss": info.cost_critic_loss * learn_f,
             "ended": ended.astype(jnp.float32),
             "ended_return": jnp.where(ended, episode_return, 0.0),
         }
@@ -210,18 +244,27 @@ def make_train(config: TrainConfig) -> Trainer:
         (ts, staged), out = jax.lax.scan(one_step, (ts, staged), jnp.arange(config.insert_block))
         return ts.replace(buffer=replay.add_block(ts.buffer, staged)), out
 
-    def evaluate(actor_params: Any, key: jax.Array) -> dict[str, jax.Array]:
-        """Deterministic episodes (``config.eval_episodes`` in parallel, full length).
+    def evaluate(
+        actor_params: Any,
+        key: jax.Array,
+        method_state: Any = None,
+        progress: jax.Array | float = 0.0,
+    ) -> dict[str, jax.Array]:
+        """Deterministic episodes (``config.eval_episodes`` in parallel, full length) with the
+        method's state and schedules at ``progress`` (defaults: its initial state, 0).
 
         Returns mean return, number of episodes that ended in a violation, mean lam.
         """
+        method_state = method.init_state() if method_state is None else method_state
+        progress = jnp.asarray(progress, jnp.float32)
         keys = jax.random.split(key, config.eval_episodes)
         start = jax.vmap(env.reset)(keys)
 
         def body(carry, _):
             state, alive, ret, violated, lam_sum = carry
+            obs = method.observe(state.obs, method_state, progress)
             action, _, extras = agent.draw(
-                actor_params, state.obs, state.safety_state, key, deterministic=True
+                actor_params, obs, state.safety_state, key, True, method_state, progress
             )
             nxt = jax.vmap(env.step)(state, action)
             ret = ret + alive * nxt.reward
@@ -249,12 +292,21 @@ def make_train(config: TrainConfig) -> Trainer:
         )
         per_step = jax.tree.map(lambda x: x.reshape(-1, *x.shape[2:]), per_block)
         eval_key = jax.random.fold_in(ts.key, ts.step)
-        eval_metrics = evaluate(ts.agent.actor_params, eval_key)
+        eval_metrics = evaluate(
+            ts.agent.actor_params, eval_key, ts.agent.method_state, progress_of(ts.step)
+        )
         params_ok = jnp.all(
             jnp.stack(
                 [
                     jnp.all(jnp.isfinite(leaf))
-                    for leaf in jax.tree.leaves((ts.agent.actor_params, ts.agent.critic_params))
+                    for leaf in jax.tree.leaves(
+                        (
+                            ts.agent.actor_params,
+                            ts.agent.critic_params,
+                            ts.agent.cost_critic_params,
+                            ts.agent.method_state,
+                        )
+                    )
                 ]
             )
         )
@@ -280,6 +332,14 @@ def make_train(config: TrainConfig) -> Trainer:
             "lam_above_half": jnp.mean((per_step["lam"] > 0.5).astype(jnp.float32)),
             "intervention_rate": jnp.mean(per_step["intervened"]),
             "risk_mean": jnp.mean(per_step["risk"]),
+            # Method-specific (zeros where not applicable): CBF infeasible QPs and correction
+            # size ||a - a_theta|| (any method), the Lagrangian dual variable and cost critic,
+            # the per-step cost rate (envelope exits, recorded for every method).
+            "infeasible_steps": jnp.sum(per_step["infeasible"]),
+            "correction_mean": jnp.mean(per_step["correction"]),
+            "dual": method.cost_weight(ts.agent.method_state),
+            "cost_rate": jnp.mean(per_step["cost"]),
+            "cost_critic_loss": jnp.sum(per_step["cost_critic_loss"]) / learned,
             "nan_step": ts.nan_step,
             "nan_what": ts.nan_what,
             **eval_metrics,

@@ -18,8 +18,9 @@ from pathlib import Path
 from autosafe_jax.config import TASK_DEFAULTS, paper_config
 from autosafe_jax.methods import method_names
 
-# The methods of the paper's Figure 4 that exist so far (more arrive with the baselines).
-PAPER_METHODS = ("sac", "autosafe")
+# The methods of the paper's Figure 4; the CBF filter (App. E.5), the AdaLam variants (E.3) and
+# the temperature ablations (E.2) run when named in --methods.
+PAPER_METHODS = ("sac", "autosafe", "simplex", "adalam", "residual", "lyapunov", "lagrangian")
 
 
 def parse_methods(text: str | None) -> list[str]:
