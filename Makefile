@@ -13,7 +13,7 @@ OUT     ?= runs
 # Two host devices so that both CPU cores work on the seed axis (sweep and bench only).
 HOST_DEVICES ?= --xla_force_host_platform_device_count=2
 
-.PHONY: install test lint sweep plot bench envelopes verify-envelopes show clean
+.PHONY: install test lint sweep plot bench bench-peer envelopes verify-envelopes show clean
 
 install: $(STAMP)
 
@@ -40,6 +40,29 @@ plot: $(STAMP)
 bench: $(STAMP)
 	XLA_FLAGS="$(HOST_DEVICES) $(XLA_FLAGS)" $(PY) -m experiments.bench
 
+# Peer SAC implementations in their own venvs, so .venv and the tests never see torch.
+# torch==2.13.0 goes in first: it is the CPU build on disk here (any other pin downloads GBs).
+PEER_VENV    := .venv-peer
+JAXPEER_VENV := .venv-jaxpeers
+
+$(PEER_VENV)/.installed:
+	test -x $(PEER_VENV)/bin/python || $(PYTHON) -m venv $(PEER_VENV)
+	$(PEER_VENV)/bin/python -m pip install -q torch==2.13.0
+	$(PEER_VENV)/bin/python -m pip install -q stable-baselines3 gymnasium
+	touch $@
+
+# Our exact pins + rejax + sbx-rl; fails if an install moved jax off our pin.
+$(JAXPEER_VENV)/.installed: pyproject.toml
+	test -x $(JAXPEER_VENV)/bin/python || $(PYTHON) -m venv $(JAXPEER_VENV)
+	$(JAXPEER_VENV)/bin/python -m pip install -q -e .
+	$(JAXPEER_VENV)/bin/python -m pip install -q rejax==0.1.3 torch==2.13.0
+	$(JAXPEER_VENV)/bin/python -m pip install -q sbx-rl
+	$(JAXPEER_VENV)/bin/python -c "import jax; assert jax.__version__ == '0.9.2', jax.__version__"
+	touch $@
+
+bench-peer: $(STAMP) $(PEER_VENV)/.installed $(JAXPEER_VENV)/.installed
+	XLA_FLAGS="$(HOST_DEVICES) $(XLA_FLAGS)" $(PY) -m experiments.bench_peer
+
 # Regenerate / re-verify the committed safety envelopes (offline, cvxpy + Clarabel).
 envelopes: $(STAMP)
 	for t in $$($(PY) -m lmi list); do $(PY) -m lmi solve $$t || exit 1; done
@@ -51,4 +74,4 @@ show: $(STAMP)
 	for t in $$($(PY) -m lmi list); do $(PY) -m envs_mjx.show $$t || exit 1; done
 
 clean:
-	rm -rf $(VENV) .pytest_cache .ruff_cache *.egg-info
+	rm -rf $(VENV) $(PEER_VENV) $(JAXPEER_VENV) .pytest_cache .ruff_cache *.egg-info

@@ -1,0 +1,561 @@
+"""Benchmark the AutoSafe training loop: throughput, compile time, memory, FLOPs, scaling.
+
+    python -m experiments.bench                 # paper sizes; writes docs/bench/bench.json
+    python -m experiments.bench --quick         # tiny smoke run (writes runs/bench-quick.json)
+    make bench                                  # the same with two host devices (both cores)
+
+Every measurement point runs in a fresh subprocess (so its peak RSS is its own and its device
+count is set before jax starts). Throughput is timed on whole jitted chunks after compilation
+and after ``--warm-chunks`` untimed chunks; a chunk is the full training loop (env step, replay
+insert, one SAC update per env step, and the chunk's closing evaluation).
+
+Sections (``--only``): ``flops`` (XLA cost analysis of one SAC update, and the update alone
+timed in a scan), ``peak`` (matmul throughput at the update's shapes on 1 and 2 devices),
+``headline`` (cart-pole, paper sizes, ``--seeds``), ``scaling`` (seeds x buffer sizes) and
+``tasks`` (compile time and 1-seed throughput of every task at its own buffer size).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import platform
+import resource
+import statistics
+import subprocess
+import sys
+import time
+from datetime import datetime, timezone
+from pathlib import Path
+from typing import Any
+
+SECTIONS = ("flops", "peak", "headline", "scaling", "tasks")
+MATMUL_SHAPES = {  # name: (lhs, rhs, contraction) for the dense layers of width 256, batch 128
+    "fwd (128,256)@(256,256)": "fwd",
+    "bwd-input (128,256)@(256,256)^T": "bwd_input",
+    "bwd-weight (128,256)^T@(128,256)": "bwd_weight",
+}
+
+
+def log(line: str) -> None:
+    """Progress on stderr (stdout of a worker carries its JSON result)."""
+    print(f"[bench] {line}", file=sys.stderr, flush=True)
+
+
+def peak_rss_mb() -> float:
+    """Peak resident set size of this process so far, MiB (Linux reports KiB)."""
+    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
+
+
+# ---------------------------------------------------------------- workers (fresh processes)
+
+
+def memory_stats(compiled: Any) -> dict[str, int]:
+    """The compiled executable's own memory analysis (bytes), fields as XLA names them."""
+    try:
+        stats = compiled.memory_analysis()
+    except Exception as exc:  # not every backend / version implements it
+        return {"error": repr(exc)}
+    if isinstance(stats, (list, tuple)):
+        stats = stats[0]
+    names = (
+        "argument_size_in_bytes",
+        "output_size_in_bytes",
+        "alias_size_in_bytes",
+        "temp_size_in_bytes",
+        "generated_code_size_in_bytes",
+        "peak_memory_in_bytes",
+    )
+    return {n: int(getattr(stats, n)) for n in names if getattr(stats, n, None) is not None}
+
+
+def cost_stats(compiled: Any) -> dict[str, float]:
+    """XLA's cost analysis of a compiled executable (flops, bytes accessed, ...)."""
+    cost = compiled.cost_analysis()
+    if isinstance(cost, (list, tuple)):
+        cost = cost[0]
+    return {
+        k: float(v) for k, v in cost.items() if k in ("flops", "bytes accessed", "transcendentals")
+    }
+
+
+def train_point(spec: dict[str, Any]) -> dict[str, Any]:
+    """Compile and time the training chunk for one (task, method, seeds, buffer) point."""
+    import jax
+
+    from autosafe_jax.config import paper_config
+    from autosafe_jax.runner import SeedParallel
+    from autosafe_jax.train import make_train
+
+    baseline = peak_rss_mb()
+    chunk = spec["chunk_steps"]
+    chunks = spec["warm_chunks"] + spec["timed_chunks"]
+    overrides: dict[str, Any] = dict(
+        seeds=spec["seeds"], chunk_steps=chunk, eval_every=chunk, total_steps=chunk * chunks
+    )
+    if spec.get("buffer_size"):
+        overrides["buffer_size"] = spec["buffer_size"]
+    config = paper_config(spec["task"], spec["method"], **overrides)
+    parallel = SeedParallel(make_train(config))
+    state = jax.block_until_ready(parallel.initial_state())
+    state_bytes = sum(leaf.nbytes for leaf in jax.tree.leaves(state))
+    compiled, compile_s = parallel.compile(state)
+    log(
+        f"{config.task}/{config.method} seeds={config.seeds} buffer={config.buffer_size}: "
+        f"compiled in {compile_s:.1f} s on {parallel.num_devices} device(s)"
+    )
+    times = []
+    for i in range(chunks):
+        start = time.perf_counter()
+        state, metrics = compiled(state)
+        jax.block_until_ready((state, metrics))
+        times.append(time.perf_counter() - start)
+        rate = config.seeds * chunk / times[-1]
+        log(f"  chunk {i + 1}/{chunks}: {times[-1]:.2f} s ({rate:.0f} seed-steps/s)")
+    timed = times[spec["warm_chunks"] :]
+    chunk_s = statistics.median(timed)
+    return {
+        **spec,
+        "buffer_size": config.buffer_size,
+        "devices": parallel.num_devices,
+        "padded_seeds": parallel.padded,
+        "compile_s": compile_s,
+        "chunk_s": timed,
+        "warm_chunk_s": times[: spec["warm_chunks"]],
+        "steps_per_s_per_seed": chunk / chunk_s,
+        "seed_steps_per_s": config.seeds * chunk / chunk_s,
+        "state_mb": state_bytes / 2**20,
+        "baseline_rss_mb": baseline,
+        "peak_rss_mb": peak_rss_mb(),
+        "executable_memory": memory_stats(compiled),
+    }
+
+
+def dense_flops(sizes: list[int], batch: int) -> int:
+    """Multiply-add FLOPs (2 per MAC) of one forward pass of an MLP with layer ``sizes``."""
+    return sum(2 * batch * a * b for a, b in zip(sizes[:-1], sizes[1:], strict=False))
+
+
+def analytic_update_flops(obs: int, act: int, hidden: tuple[int, ...], batch: int) -> float:
+    """Matmul FLOPs of one SAC update, counted by hand (cross-check of XLA's count).
+
+    A = actor forward, C = both critics forward. Target: A + C; critic loss and grads: 3C;
+    actor loss and grads: 3A + 2C (weight grads of the actor only, input grads of the critic).
+    """
+    a = dense_flops([obs, *hidden, 2 * act + 1], batch)
+    c = 2 * dense_flops([obs + act, *hidden, 1], batch)
+    return float(4 * a + 6 * c)
+
+
+def flops_point(spec: dict[str, Any]) -> dict[str, Any]:
+    """XLA's FLOP count of exactly one ``trainer.agent.update`` on one batch; the update alone
+    timed in a ``lax.scan`` of ``update_reps`` steps on a fixed batch."""
+    import jax
+    import jax.numpy as jnp
+
+    from autosafe_jax.config import paper_config
+    from autosafe_jax.train import make_train
+
+    config = paper_config(spec["task"], spec["method"], seeds=1, buffer_size=1000)
+    trainer = make_train(config)
+    state = trainer.init(jax.random.PRNGKey(0))
+    batch = jax.tree.map(
+        lambda leaf: jax.random.normal(
+            jax.random.PRNGKey(1), (config.batch_size, *leaf.shape[1:]), leaf.dtype
+        ),
+        state.buffer.data,
+    )
+    key = jax.random.PRNGKey(2)
+    update = jax.jit(trainer.agent.update)
+    compiled = update.lower(state.agent, batch, key).compile()
+    cost = cost_stats(compiled)
+
+    def many(agent, keys):
+        return jax.lax.scan(lambda s, k: (trainer.agent.update(s, batch, k)[0], None), agent, keys)[
+            0
+        ]
+
+    keys = jax.random.split(key, spec["update_reps"])
+    loop = jax.jit(many).lower(state.agent, keys).compile()
+    jax.block_until_ready(loop(state.agent, keys))
+    best = min(_timed(lambda: loop(state.agent, keys)) for _ in range(3))
+    obs = int(trainer.env.observation_size)
+    act = int(trainer.env.action_size)
+    return {
+        **spec,
+        "batch_size": config.batch_size,
+        "hidden": list(config.hidden),
+        "xla_cost": cost,
+        "update_flops": cost.get("flops"),
+        "analytic_matmul_flops": analytic_update_flops(obs, act, config.hidden, config.batch_size),
+        "update_only_per_s": spec["update_reps"] / best,
+        "jax_version": jax.__version__,
+        "dtype": str(jnp.float32.dtype),
+    }
+
+
+def _timed(fn: Any) -> float:
+    import jax
+
+    start = time.perf_counter()
+    jax.block_until_ready(fn())
+    return time.perf_counter() - start
+
+
+def matmul_rate(kind: str, devices: int, reps: int, stack: int = 8) -> float:
+    """GFLOP/s of ``reps`` dependent-accumulate matmuls of one SAC layer shape per device,
+    all ``devices`` working at once (``shard_map`` over a leading device axis)."""
+    import jax
+    import jax.numpy as jnp
+    import numpy as np
+    from jax.sharding import Mesh, PartitionSpec
+
+    batch, width = 128, 256
+    mesh = Mesh(np.array(jax.devices()[:devices]), ("d",))
+    keys = jax.random.split(jax.random.PRNGKey(0), 2)
+    xs = jax.random.normal(keys[0], (devices, stack, batch, width), jnp.float32) / 16.0
+    if kind == "bwd_weight":
+        ys = jax.random.normal(keys[1], (devices, stack, batch, width), jnp.float32) / 16.0
+    else:
+        ys = jax.random.normal(keys[1], (devices, 1, width, width), jnp.float32) / 16.0
+    ops = {
+        "fwd": lambda a, b: a @ b,
+        "bwd_input": lambda a, b: a @ b.T,
+        "bwd_weight": lambda a, b: a.T @ b,
+    }
+    op = ops[kind]
+    out_shape = (width, width) if kind == "bwd_weight" else (batch, width)
+
+    def per_device(x, y):
+        def body(i, acc):
+            j = i % stack
+            return acc + op(x[0, j], y[0, j % y.shape[1]])
+
+        return jax.lax.fori_loop(0, reps, body, jnp.zeros(out_shape, jnp.float32))[None]
+
+    spec = PartitionSpec("d")
+    fn = jax.jit(
+        jax.shard_map(per_device, mesh=mesh, in_specs=spec, out_specs=spec, check_vma=False)
+    )
+    compiled = fn.lower(xs, ys).compile()
+    jax.block_until_ready(compiled(xs, ys))
+    best = min(_timed(lambda: compiled(xs, ys)) for _ in range(3))
+    return devices * reps * 2 * batch * width * width / best / 1e9
+
+
+def peak_point(spec: dict[str, Any]) -> dict[str, Any]:
+    """Matmul throughput at the update's layer shapes on 1 device and on all devices."""
+    import jax
+
+    results: dict[str, Any] = {}
+    for devices in sorted({1, jax.device_count()}):
+        rates = {
+            label: matmul_rate(kind, devices, spec["matmul_reps"])
+            for label, kind in MATMUL_SHAPES.items()
+        }
+        # Backprop does one forward, one input-grad and one weight-grad matmul per layer.
+        mix = len(rates) / sum(1.0 / r for r in rates.values())
+        results[str(devices)] = {"gflops": rates, "mix_gflops": mix}
+        log(
+            f"matmul peak on {devices} device(s): mix {mix:.1f} GFLOP/s "
+            + ", ".join(f"{k.split()[0]} {v:.1f}" for k, v in rates.items())
+        )
+    return {**spec, "by_devices": results}
+
+
+WORKERS = {"train": train_point, "flops": flops_point, "peak": peak_point}
+
+
+def run_worker(spec: dict[str, Any]) -> None:
+    """Entry point of a measurement subprocess: one JSON line on stdout."""
+    print(json.dumps(WORKERS[spec["kind"]](spec)), flush=True)
+
+
+# ---------------------------------------------------------------- the parent
+
+
+def xla_flags(devices: int) -> str:
+    """``XLA_FLAGS`` for a worker: the caller's flags with the host device count replaced."""
+    kept = [
+        f for f in os.environ.get("XLA_FLAGS", "").split() if "host_platform_device_count" not in f
+    ]
+    return " ".join([f"--xla_force_host_platform_device_count={devices}", *kept])
+
+
+def measure(spec: dict[str, Any], devices: int, python: str = sys.executable) -> dict[str, Any]:
+    """Run one worker in a fresh process with ``devices`` host devices; errors become a row."""
+    env = dict(os.environ, XLA_FLAGS=xla_flags(devices))
+    cmd = [python, "-m", "experiments.bench", "--worker", json.dumps(spec)]
+    proc = subprocess.run(
+        cmd, env=env, stdout=subprocess.PIPE, text=True, cwd=Path(__file__).resolve().parent.parent
+    )
+    lines = [line for line in proc.stdout.splitlines() if line.startswith("{")]
+    if proc.returncode or not lines:
+        log(f"worker failed (exit {proc.returncode}): {spec}")
+        return {**spec, "error": f"exit {proc.returncode}"}
+    return json.loads(lines[-1])
+
+
+def parse_ints(text: str) -> list[int]:
+    """'1,2,5' or '1e5,2e5' -> [1, 2, 5] / [100000, 200000]."""
+    return [int(float(t)) for t in text.split(",") if t.strip()]
+
+
+def registered_tasks() -> list[str]:
+    """Tasks that are both registered in ``envs_mjx`` and have paper defaults."""
+    import envs_mjx
+    from autosafe_jax.config import TASK_DEFAULTS
+
+    return [t for t in envs_mjx.names() if t in TASK_DEFAULTS]
+
+
+def default_buffers(tasks: list[str]) -> list[int]:
+    """Each task's paper buffer size (Table 2), sorted, without repeats."""
+    from autosafe_jax.config import TASK_DEFAULTS
+
+    return sorted({int(TASK_DEFAULTS[t]["buffer_size"]) for t in tasks})
+
+
+def fraction_of_peak(
+    row: dict[str, Any], update_flops: float | None, peak: dict | None
+) -> float | None:
+    """Update FLOP/s the loop sustains over the matmul mix peak of the devices it used."""
+    if not update_flops or not peak or "error" in row:
+        return None
+    by_dev = peak.get("by_devices", {}).get(str(row["devices"]))
+    if not by_dev:
+        return None
+    # Padding seeds (5 seeds on 2 devices run as 6) do real work too.
+    achieved = row["padded_seeds"] * row["steps_per_s_per_seed"] * update_flops
+    return achieved / (by_dev["mix_gflops"] * 1e9)
+
+
+def format_table(headers: list[str], rows: list[list[Any]]) -> str:
+    """A plain aligned text table."""
+    cells = [[_fmt(c) for c in r] for r in rows]
+    widths = [
+        max(len(h), *(len(r[i]) for r in cells)) if cells else len(h) for i, h in enumerate(headers)
+    ]
+    out = ["  ".join(h.rjust(w) for h, w in zip(headers, widths, strict=True))]
+    out.append("  ".join("-" * w for w in widths))
+    out += ["  ".join(c.rjust(w) for c, w in zip(r, widths, strict=True)) for r in cells]
+    return "\n".join(out)
+
+
+def _fmt(value: Any) -> str:
+    if value is None:
+        return "-"
+    if isinstance(value, float):
+        return f"{value:.3g}" if abs(value) < 10 else f"{value:.0f}"
+    return str(value)
+
+
+def train_rows(
+    points: list[dict[str, Any]], flops: float | None, peak: dict | None
+) -> list[list[Any]]:
+    """Table rows for training points."""
+    rows = []
+    for p in points:
+        if "error" in p:
+            rows.append(
+                [p["task"], p["seeds"], p.get("buffer_size"), "error", None, None, None, None, None]
+            )
+            continue
+        frac = fraction_of_peak(p, flops, peak)
+        rows.append(
+            [
+                p["task"],
+                p["seeds"],
+                p["buffer_size"],
+                p["devices"],
+                p["compile_s"],
+                p["steps_per_s_per_seed"],
+                p["seed_steps_per_s"],
+                p["peak_rss_mb"],
+                None if frac is None else f"{100 * frac:.0f}%",
+            ]
+        )
+    return rows
+
+
+TRAIN_HEADERS = [
+    "task",
+    "seeds",
+    "buffer",
+    "devices",
+    "compile s",
+    "steps/s/seed",
+    "seed-steps/s",
+    "peak RSS MiB",
+    "of peak",
+]
+
+
+def report(result: dict[str, Any]) -> str:
+    """The human-readable summary printed at the end."""
+    parts = [f"autosafe-jax benchmark ({result['meta']['when']}, {result['meta']['cpu']})"]
+    flops = result.get("flops") or {}
+    update_flops = flops.get("update_flops")
+    peak = result.get("peak")
+    if flops and "error" not in flops:
+        parts.append(
+            f"one SAC update: {update_flops / 1e6:.0f} MFLOP (XLA cost analysis), "
+            f"{flops['analytic_matmul_flops'] / 1e6:.0f} MFLOP matmuls by hand; "
+            f"update alone {flops['update_only_per_s']:.0f}/s on 1 device"
+        )
+    if peak and "error" not in peak:
+        for d, v in peak["by_devices"].items():
+            parts.append(f"matmul peak, {d} device(s): {v['mix_gflops']:.1f} GFLOP/s (fwd/bwd mix)")
+    for name in ("headline", "scaling", "tasks"):
+        if result.get(name):
+            parts.append(
+                f"\n{name}:\n"
+                + format_table(TRAIN_HEADERS, train_rows(result[name], update_flops, peak))
+            )
+    return "\n".join(parts)
+
+
+def build_parser() -> argparse.ArgumentParser:
+    """The CLI."""
+    parser = argparse.ArgumentParser(
+        prog="python -m experiments.bench",
+        description=__doc__,
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+    )
+    parser.add_argument("--quick", action="store_true", help="tiny sizes for a smoke test")
+    parser.add_argument(
+        "--seeds", default="1,5", help="headline seed counts on cart-pole (default 1,5)"
+    )
+    parser.add_argument(
+        "--chunk-steps", type=int, default=2000, help="env steps per timed chunk (default 2000)"
+    )
+    parser.add_argument(
+        "--warm-chunks", type=int, default=1, help="untimed chunks after compile (default 1)"
+    )
+    parser.add_argument(
+        "--timed-chunks", type=int, default=2, help="timed chunks; the median counts (default 2)"
+    )
+    parser.add_argument(
+        "--scale-seeds", default="1,2,5,10", help="seed counts of the scaling table"
+    )
+    parser.add_argument(
+        "--scale-buffers",
+        default=None,
+        help="buffer sizes of the scaling table (default: every registered task's paper size)",
+    )
+    parser.add_argument(
+        "--tasks", default=None, help="tasks for compile time (default: every registered task)"
+    )
+    parser.add_argument("--method", default="autosafe", help="method trained (default autosafe)")
+    parser.add_argument(
+        "--devices", type=int, default=2, help="host devices for multi-seed points (default 2)"
+    )
+    parser.add_argument("--matmul-reps", type=int, default=2000, help="matmuls per timed peak call")
+    parser.add_argument(
+        "--update-reps", type=int, default=500, help="updates in the update-only timing"
+    )
+    parser.add_argument(
+        "--only", default=",".join(SECTIONS), help=f"comma-separated sections: {','.join(SECTIONS)}"
+    )
+    parser.add_argument(
+        "--out",
+        default=None,
+        help="JSON output (default docs/bench/bench.json; --quick: runs/bench-quick.json)",
+    )
+    parser.add_argument("--worker", default=None, help=argparse.SUPPRESS)
+    return parser
+
+
+def apply_quick(args: argparse.Namespace) -> None:
+    """Shrink every size for a smoke run (a few hundred steps in all)."""
+    args.seeds, args.scale_seeds, args.scale_buffers = "1,2", "1,2", "1000"
+    args.chunk_steps, args.warm_chunks, args.timed_chunks = 100, 1, 1
+    args.tasks = args.tasks or "cartpole"
+    args.matmul_reps, args.update_reps = 20, 10
+
+
+def run_sections(args: argparse.Namespace) -> dict[str, Any]:
+    """Measure every requested section; returns the JSON-able result."""
+    sections = [s for s in args.only.split(",") if s]
+    unknown = sorted(set(sections) - set(SECTIONS))
+    if unknown:
+        raise SystemExit(f"error: unknown section(s) {unknown}; valid: {', '.join(SECTIONS)}")
+    tasks = args.tasks.split(",") if args.tasks else registered_tasks()
+    buffers = parse_ints(args.scale_buffers) if args.scale_buffers else default_buffers(tasks)
+    base = dict(
+        kind="train",
+        task="cartpole",
+        method=args.method,
+        chunk_steps=args.chunk_steps,
+        warm_chunks=args.warm_chunks,
+        timed_chunks=args.timed_chunks,
+    )
+    result: dict[str, Any] = {"meta": machine_meta(args)}
+    cache: dict[str, dict] = {}
+
+    def train(seeds: int, buffer: int | None, task: str = "cartpole") -> dict[str, Any]:
+        spec = dict(base, task=task, seeds=seeds, buffer_size=buffer)
+        tag = json.dumps(spec, sort_keys=True)
+        if tag not in cache:
+            log(f"training point: task={task} seeds={seeds} buffer={buffer or 'paper'}")
+            cache[tag] = measure(spec, args.devices)
+        return cache[tag]
+
+    if "flops" in sections:
+        log("FLOPs of one update (XLA cost analysis)")
+        result["flops"] = measure(
+            dict(kind="flops", task="cartpole", method=args.method, update_reps=args.update_reps), 1
+        )
+    if "peak" in sections:
+        log("matmul peak at the update's shapes")
+        result["peak"] = measure(dict(kind="peak", matmul_reps=args.matmul_reps), args.devices)
+    cartpole_buffer = 1000 if args.quick else None
+    if "headline" in sections:
+        result["headline"] = [train(s, cartpole_buffer) for s in parse_ints(args.seeds)]
+    if "scaling" in sections:
+        result["scaling"] = [train(s, b) for b in buffers for s in parse_ints(args.scale_seeds)]
+    if "tasks" in sections:
+        result["tasks"] = [train(1, 1000 if args.quick else None, task) for task in tasks]
+    return result
+
+
+def machine_meta(args: argparse.Namespace) -> dict[str, Any]:
+    """Where and how the numbers were taken."""
+    cpu = platform.processor() or platform.machine()
+    try:
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            if line.startswith("model name"):
+                cpu = line.split(":", 1)[1].strip()
+                break
+    except OSError:
+        pass
+    return {
+        "when": datetime.now(timezone.utc).isoformat(timespec="seconds"),
+        "cpu": cpu,
+        "cores": os.cpu_count(),
+        "load_avg_at_start": os.getloadavg(),
+        "python": platform.python_version(),
+        "args": {k: v for k, v in vars(args).items() if k != "worker"},
+        "xla_flags": os.environ.get("XLA_FLAGS", ""),
+    }
+
+
+def main(argv: list[str] | None = None) -> None:
+    args = build_parser().parse_args(argv)
+    if args.worker:
+        run_worker(json.loads(args.worker))
+        return
+    if args.quick:
+        apply_quick(args)
+    out = Path(args.out or ("runs/bench-quick.json" if args.quick else "docs/bench/bench.json"))
+    result = run_sections(args)
+    from autosafe_jax.runner import write_atomic
+
+    write_atomic(out, json.dumps(result, indent=2) + "\n")
+    print(report(result))
+    log(f"wrote {out}")
+
+
+if __name__ == "__main__":
+    main()
