@@ -62,7 +62,7 @@ def plot_task(task: str, out: str | Path, path: str | Path | None = None) -> Pat
     ax_vio.set(
         title=f"{task}: total safety violations (training)",
         xlabel="env steps",
-        ylabel="episodes ended by a violation",
+        ylabel="violation episodes per seed (cumulative)",
     )
     ax_vio.set_ylim(bottom=0, top=max(1.0, ax_vio.get_ylim()[1]))
     for ax in (ax_ret, ax_vio):
