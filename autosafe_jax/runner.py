@@ -16,9 +16,7 @@ from __future__ import annotations
 
 import json
 import math
-import os
 import sys
-import tempfile
 import time
 from collections.abc import Callable
 from pathlib import Path
@@ -32,6 +30,7 @@ from jax.sharding import Mesh, NamedSharding, PartitionSpec
 
 from autosafe_jax.config import TrainConfig
 from autosafe_jax.train import NAN_QUANTITIES, Trainer, TrainState, make_train
+from lmi.envelope import atomic_write
 
 
 class ConfigMismatchError(ValueError):
@@ -45,18 +44,7 @@ class TrainingDivergedError(RuntimeError):
 def write_atomic(path: Path, text: str) -> None:
     """Write ``text`` to ``path`` through a temporary file and ``os.replace`` (never partial)."""
     path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
-    try:
-        with os.fdopen(fd, "w") as f:
-            f.write(text)
-            f.flush()
-            os.fsync(f.fileno())
-        os.chmod(tmp, 0o644)  # mkstemp makes files private; results are meant to be shared
-        os.replace(tmp, path)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-        raise
+    atomic_write(path, lambda f: f.write(text.encode()))
 
 
 def seed_keys(config: TrainConfig, padded: int) -> jax.Array:

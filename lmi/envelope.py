@@ -155,7 +155,7 @@ def validate_envelope(env: Envelope, source: str = "envelope") -> None:
         raise EnvelopeError(f"{source}: P is not positive definite (min eigenvalue {min_eig:.3g})")
 
 
-def _atomic_write(path: Path, write) -> None:
+def atomic_write(path: Path, write) -> None:
     """Write via ``write(file_object)`` to a temp file beside ``path``, then ``os.replace`` it."""
     fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
     try:
@@ -195,9 +195,9 @@ def save_envelope(env: Envelope, report: dict, directory: str | os.PathLike | No
         action_names=np.array(env.action_names, dtype=str),
     )
     npz_path = directory / f"{env.task}.npz"
-    _atomic_write(npz_path, lambda f: np.savez(f, **arrays))
+    atomic_write(npz_path, lambda f: np.savez(f, **arrays))
     text = json.dumps(report, indent=2, sort_keys=False) + "\n"
-    _atomic_write(directory / f"{env.task}.json", lambda f: f.write(text.encode()))
+    atomic_write(directory / f"{env.task}.json", lambda f: f.write(text.encode()))
     return npz_path
 
 
