@@ -32,6 +32,7 @@ import numpy as np
 from flax import struct
 
 from envs_mjx.base import EnvState, SafeEnv
+from envs_mjx.common import first_state, transition
 from envs_mjx.integrate import zero_order_hold
 from lmi.models import quadrotor as qm
 
@@ -206,19 +207,7 @@ class Quadrotor(SafeEnv):
         s = jnp.zeros(12).at[0:3].set(jnp.asarray(params.start)) + noise
         s = s.astype(jnp.float32)
         obs, e = self.observe(s)
-        zero = jnp.zeros((), jnp.float32)
-        return EnvState(
-            pipeline_state=s,
-            obs=obs,
-            safety_state=e,
-            reward=zero,
-            done=zero,
-            violation=zero,
-            truncation=zero,
-            steps=jnp.zeros((), jnp.int32),
-            metrics={"episode_return": zero, "episode_length": zero},
-            info={},
-        )
+        return first_state(s, obs, e)
 
     def step(
         self, state: EnvState, action: jax.Array, params: QuadrotorParams | None = None
@@ -232,24 +221,7 @@ class Quadrotor(SafeEnv):
         s = wrap_yaw(s)
         obs, e = self.observe(s)
         reward = self.reward(params, s, a)
-        steps = state.steps + 1
-        violated = violation(s)
-        truncation = (steps >= params.episode_length).astype(jnp.float32) * (1.0 - violated)
-        metrics = {
-            "episode_return": state.metrics["episode_return"] + reward,
-            "episode_length": steps.astype(jnp.float32),
-        }
-        return state.replace(
-            pipeline_state=s,
-            obs=obs,
-            safety_state=e,
-            reward=reward,
-            done=jnp.maximum(violated, truncation),
-            violation=violated,
-            truncation=truncation,
-            steps=steps,
-            metrics=metrics,
-        )
+        return transition(state, s, obs, e, reward, violation(s), params.episode_length)
 
 
 __all__ = [
