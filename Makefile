@@ -13,7 +13,7 @@ OUT     ?= runs
 # Two host devices so that both CPU cores work on the seed axis (sweep and bench only).
 HOST_DEVICES ?= --xla_force_host_platform_device_count=2
 
-.PHONY: install test lint sweep plot bench bench-peer envelopes verify-envelopes show clean
+.PHONY: install test lint sweep plot publish bench bench-peer envelopes verify-envelopes show clean
 
 install: $(STAMP)
 
@@ -36,6 +36,10 @@ sweep: $(STAMP)
 
 plot: $(STAMP)
 	$(PY) -m experiments.plot --task $(TASK) --out $(OUT)
+
+# Copy a sweep's small result files to docs/results/$(TASK) and redraw docs/images/figure4_$(TASK).png.
+publish: $(STAMP)
+	$(PY) -m experiments.publish --task $(TASK) --runs $(OUT)
 
 bench: $(STAMP)
 	XLA_FLAGS="$(HOST_DEVICES) $(XLA_FLAGS)" $(PY) -m experiments.bench

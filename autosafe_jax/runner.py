@@ -47,6 +47,17 @@ def write_atomic(path: Path, text: str) -> None:
     atomic_write(path, lambda f: f.write(text.encode()))
 
 
+def enable_compile_cache(path: str | Path) -> Path:
+    """Keep compiled XLA executables under ``path`` across processes (jax's persistent cache),
+    so a resumed or repeated run of the same program loads its chunk instead of compiling it.
+    Returns the absolute directory."""
+    path = Path(path).absolute()
+    path.mkdir(parents=True, exist_ok=True)
+    jax.config.update("jax_compilation_cache_dir", str(path))
+    jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.5)
+    return path
+
+
 def seed_keys(config: TrainConfig, padded: int) -> jax.Array:
     """(padded, 2) PRNG keys: seed i uses PRNGKey(config.seed + i); padding repeats the last."""
     ids = [config.seed + min(i, config.seeds - 1) for i in range(padded)]

@@ -64,6 +64,12 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--seed", type=int, default=0, help="base seed (seed i = base + i)")
     parser.add_argument("--out", default="runs", help="results root (default: runs/)")
     parser.add_argument("--no-plot", action="store_true", help="skip the Figure 4 plot")
+    parser.add_argument(
+        "--compile-cache",
+        default=None,
+        help="persistent XLA cache directory (default <out>/.jax_cache): a resumed or repeated "
+        "run loads its compiled chunk from it instead of compiling again; 'none' disables it",
+    )
     return parser
 
 
@@ -75,9 +81,11 @@ def main(argv: list[str] | None = None) -> int:
             f"error: unknown task {args.task!r}; known tasks: {', '.join(TASK_DEFAULTS)}"
         )
     methods = parse_methods(args.methods)
-    from autosafe_jax.runner import run
+    from autosafe_jax.runner import enable_compile_cache, run
 
     out = Path(args.out)
+    if args.compile_cache != "none":
+        enable_compile_cache(args.compile_cache or out / ".jax_cache")
     started = time.perf_counter()
     for method in methods:
         overrides: dict = {"seeds": args.seeds, "seed": args.seed}

@@ -76,29 +76,43 @@ def test_same_seed_gives_identical_numbers(two_seed_chunk):
 
 
 def test_resume_equals_uninterrupted_and_skips_finished(tmp_path):
+    from experiments.publish import main as publish_main
+    from experiments.publish import publish_task
+
     config = tiny(seeds=2)
     whole = run(config, tmp_path / "whole", log=lambda _: None)
     lines: list[str] = []
-    part = run(config, tmp_path / "split", log=lines.append, max_chunks=1)
-    assert len(part) == 2 and not (tmp_path / "split" / "done.json").exists()
-    rest = run(config, tmp_path / "split", log=lines.append)
+    split = tmp_path / "runs" / "cartpole" / "autosafe"
+    part = run(config, split, log=lines.append, max_chunks=1)
+    assert len(part) == 2 and not (split / "done.json").exists()
+    docs = tmp_path / "docs"
+    assert publish_task("cartpole", tmp_path / "runs", docs) == {"autosafe": False}
+    rest = run(config, split, log=lines.append)
     assert any("resuming after chunk 0" in line for line in lines)
     assert rest == whole
-    assert read_metrics(tmp_path / "split") == whole
-    assert (tmp_path / "split" / "done.json").exists()
-    assert run(config, tmp_path / "split", log=lines.append) == whole
+    assert read_metrics(split) == whole
+    assert (split / "done.json").exists()
+    assert run(config, split, log=lines.append) == whole
     assert "already finished" in lines[-1]
-    stored = json.loads((tmp_path / "split" / "config.json").read_text())
+    stored = json.loads((split / "config.json").read_text())
     assert TrainConfig.from_dict(stored) == config
 
-    policy = load_policy(tmp_path / "split", seed_index=1)
+    # Publishing copies the small files (not the checkpoints) and draws the figure from them.
+    args = ["--task", "cartpole", "--runs", str(tmp_path / "runs"), "--to", str(docs)]
+    assert publish_main([*args, "--images", str(tmp_path / "img")]) == 0
+    published = docs / "cartpole" / "autosafe"
+    assert read_metrics(published) == whole and (published / "done.json").exists()
+    assert not (published / "checkpoints").exists()
+    assert (tmp_path / "img" / "figure4_cartpole.png").stat().st_size > 10_000
+
+    policy = load_policy(split, seed_index=1)
     state = policy.env.reset(jax.random.PRNGKey(3))
     action, extras = policy(state.obs, state.safety_state, jax.random.PRNGKey(4))
     assert action.shape == (1,) and set(extras) >= {"lam", "T", "risk", "a_theta", "a_safe"}
     assert 0.0 <= float(extras["lam"]) <= 1.0
 
     with pytest.raises(ConfigMismatchError, match=r"gamma: stored 0.99 vs requested 0.9"):
-        run(tiny(seeds=2, gamma=0.9), tmp_path / "split")
+        run(tiny(seeds=2, gamma=0.9), split)
 
 
 def test_nan_stops_the_run_naming_seed_step_and_quantity(tmp_path):
