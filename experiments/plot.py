@@ -71,8 +71,11 @@ def plot_task(task: str, out: str | Path, path: str | Path | None = None) -> Pat
     ax_ret.legend(loc="lower right")
     fig.suptitle("mean ± standard error over seeds", fontsize=9)
     fig.tight_layout()
+    from lmi.envelope import atomic_write
+
     target = Path(path) if path else root / "figure4.png"
-    fig.savefig(target, dpi=120)
+    target.parent.mkdir(parents=True, exist_ok=True)
+    atomic_write(target, lambda f: fig.savefig(f, format="png", dpi=120))
     plt.close(fig)
     return target
 

@@ -171,3 +171,32 @@ def test_short_cartpole_run_learns_and_autosafe_stays_safe():
     assert np.all(trained > np.array(untrained) + 5.0), (untrained, trained)
     assert np.all(metrics["train_violations"][:2] == 0)
     assert np.all(metrics["nan_step"][:2] == -1)
+
+
+def test_compile_cache_stores_and_reuses_the_chunk(tmp_path):
+    """A second process compiling the same chunk loads it from the persistent cache."""
+    import subprocess
+    import sys
+
+    code = f"""
+import jax
+from jax._src import monitoring
+from autosafe_jax.config import paper_config
+from autosafe_jax.runner import SeedParallel, enable_compile_cache
+from autosafe_jax.train import make_train
+hits = []
+monitoring.register_event_listener(
+    lambda name, **kw: hits.append(name) if name.endswith("cache_hits") else None)
+enable_compile_cache({str(tmp_path / "cache")!r})
+config = paper_config("cartpole", "sac", seeds=1, **{TINY!r})
+parallel = SeedParallel(make_train(config))
+parallel.compile(parallel.initial_state())
+print("HITS", len(hits))
+"""
+    runs = [
+        subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
+        for _ in range(2)
+    ]
+    hits = [int(r.stdout.split("HITS")[-1]) for r in runs]
+    assert any((tmp_path / "cache").iterdir())
+    assert hits[0] == 0 and hits[1] >= 1
