@@ -7,7 +7,9 @@ For every method directory under ``<runs>/<task>/`` that holds ``metrics.jsonl``
 ``config.json``, ``metrics.jsonl`` and (when the run finished) ``done.json`` into
 ``<to>/<task>/<method>/`` (checkpoints stay behind: they are large and machine-specific), then
 draws Figure 4 from the copies into ``<images>/figure4_<task>.png``, so the README's figure is
-reproducible from committed files. Unfinished runs are copied too and reported as such.
+reproducible from committed files, and prints a Markdown table of each method's headline
+numbers (evaluation return, training violations). Unfinished runs are copied too and reported
+as such.
 """
 
 from __future__ import annotations
@@ -17,6 +19,8 @@ import json
 import shutil
 import sys
 from pathlib import Path
+
+import numpy as np
 
 RESULT_FILES = ("config.json", "metrics.jsonl", "done.json")
 
@@ -45,6 +49,42 @@ def publish_task(task: str, runs: Path, to: Path) -> dict[str, bool]:
     return published
 
 
+def summarise(run_dir: Path) -> dict[str, float | int]:
+    """Headline numbers of one run: final evaluation return (mean and standard error over
+    seeds), the return after the first and second chunks, and the training episodes that ended
+    in a violation (summed over seeds), at the last chunk every seed finished."""
+    from experiments.plot import load_curves
+
+    curves = load_curves(run_dir)
+    ret, vio = curves["eval_return"], curves["train_violations"]
+    seeds = ret.shape[0]
+    se = float(ret[:, -1].std(ddof=1) / np.sqrt(seeds)) if seeds > 1 else 0.0
+    return {
+        "seeds": seeds,
+        "steps": int(curves["step"][0, -1]),
+        "first_return": float(ret[:, 0].mean()),
+        "second_return": float(ret[:, min(1, ret.shape[1] - 1)].mean()),
+        "final_return": float(ret[:, -1].mean()),
+        "final_return_se": se,
+        "violations": int(vio[:, -1].sum()),
+    }
+
+
+def summary_table(root: Path, methods: list[str]) -> str:
+    """A Markdown table of ``summarise`` for each method directory under ``root``."""
+    lines = [
+        "| method | steps | eval return: 1st / 2nd / last evaluation | training violations |",
+        "| --- | --- | --- | --- |",
+    ]
+    for method in methods:
+        n = summarise(root / method)
+        lines.append(
+            f"| {method} | {n['steps']} | {n['first_return']:.1f} / {n['second_return']:.1f} / "
+            f"{n['final_return']:.1f} ± {n['final_return_se']:.1f} | {n['violations']} |"
+        )
+    return "\n".join(lines)
+
+
 def main(argv: list[str] | None = None) -> int:
     """Entry point: publish one task's results and redraw its figure from the copies."""
     parser = argparse.ArgumentParser(
@@ -62,6 +102,7 @@ def main(argv: list[str] | None = None) -> int:
     for method, finished in published.items():
         state = "finished" if finished else "NOT finished (partial curves)"
         print(f"{args.task}/{method}: {state}", file=sys.stderr)
+    print(summary_table(Path(args.to) / args.task, list(published)), file=sys.stderr)
     print(json.dumps({"task": args.task, "methods": published, "figure": str(figure)}))
     return 0
 

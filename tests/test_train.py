@@ -77,7 +77,7 @@ def test_same_seed_gives_identical_numbers(two_seed_chunk):
 
 def test_resume_equals_uninterrupted_and_skips_finished(tmp_path):
     from experiments.publish import main as publish_main
-    from experiments.publish import publish_task
+    from experiments.publish import publish_task, summarise
 
     config = tiny(seeds=2)
     whole = run(config, tmp_path / "whole", log=lambda _: None)
@@ -104,6 +104,10 @@ def test_resume_equals_uninterrupted_and_skips_finished(tmp_path):
     assert read_metrics(published) == whole and (published / "done.json").exists()
     assert not (published / "checkpoints").exists()
     assert (tmp_path / "img" / "figure4_cartpole.png").stat().st_size > 10_000
+    last = [r for r in whole if r["chunk"] == max(row["chunk"] for row in whole)]
+    headline = summarise(published)
+    assert headline["violations"] == sum(r["train_violations"] for r in last)
+    assert headline["final_return"] == pytest.approx(np.mean([r["eval_return"] for r in last]))
 
     policy = load_policy(split, seed_index=1)
     state = policy.env.reset(jax.random.PRNGKey(3))
