@@ -5,6 +5,8 @@ from __future__ import annotations
 import dataclasses
 from typing import Any
 
+WARMUP_ACTIONS = ("uniform", "policy")
+
 
 @dataclasses.dataclass(frozen=True)
 class TrainConfig:
@@ -31,9 +33,12 @@ class TrainConfig:
     autotune_alpha: bool = False  # learn alpha towards target_entropy instead
     alpha_lr: float = 3e-4  # Adam step for log(alpha) when autotuned
     target_entropy: float | None = None  # default: -action_size
-    # Updates start after this many env steps; meanwhile a_theta is drawn uniformly in the
-    # action box and still composed by the method, so AutoSafe stays safe while warming up.
+    # Updates start after this many env steps. Meanwhile a_theta is drawn per warmup_actions
+    # and still composed by the method, so AutoSafe stays safe while warming up:
+    # "uniform" = uniformly in the action box, "policy" = the freshly initialised actor's own
+    # samples (the quadrotor default: uniform thrusts are too violent even when blended).
     warmup_steps: int = 1_000
+    warmup_actions: str = "uniform"
     eval_every: int = 10_000  # env steps between deterministic evaluations (Table 1)
     eval_episodes: int = 5  # episodes per evaluation, run in parallel
     chunk_steps: int = 10_000  # env steps per jitted chunk (a chunk ends with an evaluation)
@@ -71,6 +76,10 @@ class TrainConfig:
             raise ValueError(f"gamma must be in (0, 1], got {self.gamma}")
         if not 0.0 < self.tau <= 1.0:
             raise ValueError(f"tau must be in (0, 1], got {self.tau}")
+        if self.warmup_actions not in WARMUP_ACTIONS:
+            raise ValueError(
+                f"warmup_actions must be one of {WARMUP_ACTIONS}, got {self.warmup_actions!r}"
+            )
         if not 0.0 < self.t_min < self.t_max:
             raise ValueError(f"need 0 < t_min < t_max, got {self.t_min}, {self.t_max}")
 
@@ -106,12 +115,17 @@ class TrainConfig:
         return [k for k in a if a[k] != b[k]]
 
 
-# Table 2 of the paper (replay size, entropy coefficient, steps, episode length).
+# Table 2 of the paper (replay size, entropy coefficient, steps, episode length), plus our
+# per-task warm-up choice.
 TASK_DEFAULTS: dict[str, dict[str, Any]] = {
     "cartpole": dict(buffer_size=200_000, alpha=0.1, total_steps=200_000, episode_length=500),
     "glucose": dict(buffer_size=100_000, alpha=0.2, total_steps=100_000, episode_length=200),
     "quadrotor": dict(
-        buffer_size=1_000_000, alpha=0.005, total_steps=1_000_000, episode_length=1000
+        buffer_size=1_000_000,
+        alpha=0.005,
+        total_steps=1_000_000,
+        episode_length=1000,
+        warmup_actions="policy",  # not in Table 2: see TrainConfig.warmup_actions
     ),
     "quadruped": dict(buffer_size=5_000_000, alpha=0.005, total_steps=500_000, episode_length=3000),
 }

@@ -127,12 +127,14 @@ def make_train(config: TrainConfig) -> Trainer:
         warming_up: jax.Array,
         progress: jax.Array,
     ) -> tuple[jax.Array, dict[str, jax.Array], dict[str, jax.Array]]:
-        """Exploration action: during warm-up ``a_theta`` is uniform in the action box, and
-        either way the method composes the executed action (AutoSafe stays safe).
+        """Exploration action: during warm-up ``a_theta`` is uniform in the action box (with
+        ``warmup_actions="uniform"``) or the actor's own sample ("policy"), and either way the
+        method composes the executed action (AutoSafe stays safe).
         obs: what the networks see. Returns (action, extras, step metrics)."""
         mean, log_std, temp_head = agent.actor.apply(agent_state.actor_params, obs)
         a_theta, log_prob = squashed_gaussian(mean, log_std, key, constants.low, constants.high)
-        a_theta = jnp.where(warming_up, uniform, a_theta)
+        if config.warmup_actions == "uniform":
+            a_theta = jnp.where(warming_up, uniform, a_theta)
         action, _, extras, step_metrics = method.compose(
             a_theta,
             log_prob,

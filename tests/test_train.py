@@ -204,3 +204,22 @@ print("HITS", len(hits))
     hits = [int(r.stdout.split("HITS")[-1]) for r in runs]
     assert any((tmp_path / "cache").iterdir())
     assert hits[0] == 0 and hits[1] >= 1
+
+
+def test_warmup_actions_uniform_or_the_fresh_actors_own():
+    """During warm-up the stored actions are uniform in the box, or the fresh actor's samples
+    (which concentrate around the box centre), and the choice is validated."""
+    spreads = {}
+    for mode in ("uniform", "policy"):
+        config = tiny("sac", seeds=1, warmup_steps=400, chunk_steps=200, warmup_actions=mode)
+        trainer = make_train(config)
+        state, _ = jax.jit(trainer.train_chunk)(trainer.init(jax.random.PRNGKey(0)))
+        actions = np.asarray(state.buffer.data.action[: int(state.buffer.size)])
+        low, high = np.asarray(trainer.constants.low), np.asarray(trainer.constants.high)
+        assert np.all((actions >= low) & (actions <= high))
+        spreads[mode] = float(actions.std() / (high - low)[0])
+    assert abs(spreads["uniform"] - 12**-0.5) < 0.05  # the std of a uniform over the box
+    assert spreads["policy"] < 0.8 * spreads["uniform"]  # 0.65 measured; ~1 if ignored
+    assert paper_config("quadrotor").warmup_actions == "policy"
+    with pytest.raises(ValueError, match="warmup_actions must be one of"):
+        tiny(warmup_actions="random")
