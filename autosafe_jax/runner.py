@@ -47,11 +47,27 @@ def write_atomic(path: Path, text: str) -> None:
     atomic_write(path, lambda f: f.write(text.encode()))
 
 
+def host_fingerprint() -> str:
+    """A short hash of this CPU's model and instruction-set flags (``/proc/cpuinfo`` on Linux,
+    ``platform`` elsewhere): compiled CPU executables are only valid on matching hosts."""
+    import hashlib
+    import platform
+
+    text = f"{platform.machine()} {platform.processor()}"
+    cpuinfo = Path("/proc/cpuinfo")
+    if cpuinfo.exists():
+        lines = cpuinfo.read_text().splitlines()
+        keep = [ln for ln in lines if ln.startswith(("model name", "flags"))][:2]
+        text += " ".join(keep)
+    return hashlib.sha256(text.encode()).hexdigest()[:12]
+
+
 def enable_compile_cache(path: str | Path) -> Path:
-    """Keep compiled XLA executables under ``path`` across processes (jax's persistent cache),
-    so a resumed or repeated run of the same program loads its chunk instead of compiling it.
-    Returns the absolute directory."""
-    path = Path(path).absolute()
+    """Keep compiled XLA executables under ``path/<host_fingerprint()>`` across processes (jax's
+    persistent cache), so a resumed or repeated run of the same program loads its chunk instead
+    of compiling it; a results directory copied to another kind of CPU never loads executables
+    built for this one. Returns the absolute cache directory."""
+    path = Path(path).absolute() / host_fingerprint()
     path.mkdir(parents=True, exist_ok=True)
     jax.config.update("jax_compilation_cache_dir", str(path))
     jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.5)

@@ -202,7 +202,9 @@ print("HITS", len(hits))
         for _ in range(2)
     ]
     hits = [int(r.stdout.split("HITS")[-1]) for r in runs]
-    assert any((tmp_path / "cache").iterdir())
+    from autosafe_jax.runner import host_fingerprint
+
+    assert any((tmp_path / "cache" / host_fingerprint()).iterdir())
     assert hits[0] == 0 and hits[1] >= 1
 
 
