@@ -145,3 +145,25 @@ def paper_config(task: str, method: str = "autosafe", **overrides: Any) -> Train
     values: dict[str, Any] = dict(TASK_DEFAULTS[task], task=task, method=method)
     values.update(overrides)
     return TrainConfig(**values)
+
+
+# Tiny sizes for smoke runs, tests and notebook demos: a chunk compiles in seconds.
+SMOKE_SIZES: dict[str, Any] = dict(
+    seeds=1,
+    total_steps=200,
+    chunk_steps=200,
+    eval_every=200,
+    buffer_size=1000,
+    hidden=(16, 16),
+    batch_size=16,
+    warmup_steps=50,
+    eval_episodes=2,
+    episode_length=100,
+    insert_block=50,
+)
+
+
+def smoke_config(task: str = "cartpole", method: str = "autosafe", **overrides: Any) -> TrainConfig:
+    """``paper_config(task, method)`` at ``SMOKE_SIZES`` (tiny networks, buffer and budget),
+    with ``overrides`` applied on top. For tests and demos, not for results."""
+    return paper_config(task, method, **{**SMOKE_SIZES, **overrides})

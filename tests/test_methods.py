@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 
 from autosafe_jax import cbf, safety
-from autosafe_jax.config import paper_config
+from autosafe_jax.config import smoke_config
 from autosafe_jax.methods import (
     COST_BUDGET,
     LAM_INIT,
@@ -272,25 +272,14 @@ def test_cbf_rows_are_the_barrier_condition_on_the_linear_model(discrete):
 
 # --- every method trains -------------------------------------------------------------------------
 
-TINY = dict(
-    seeds=1,
-    total_steps=300,
-    chunk_steps=300,
-    eval_every=300,
-    buffer_size=300,
-    hidden=(16, 16),
-    batch_size=16,
-    warmup_steps=50,
-    eval_episodes=2,
-    episode_length=100,
-    insert_block=50,
-)
+# One chunk that is the whole run, and a buffer just big enough for it.
+SIZES = dict(total_steps=300, chunk_steps=300, eval_every=300, buffer_size=300)
 _KEYS: dict[str, set[str]] = {}
 
 
 @pytest.mark.parametrize("name", method_names())
 def test_every_method_trains_on_cartpole_without_nan(name):
-    trainer = make_train(paper_config("cartpole", name, **TINY))
+    trainer = make_train(smoke_config("cartpole", name, **SIZES))
     state, metrics = jax.jit(trainer.train_chunk)(trainer.init(jax.random.PRNGKey(0)))
     metrics = jax.device_get(metrics)
     assert int(metrics["nan_step"]) == -1 and int(metrics["step"]) == 300
@@ -319,7 +308,7 @@ def test_load_policy_binds_the_checkpointed_method_state(tmp_path):
     from autosafe_jax import load_policy
     from autosafe_jax.runner import run
 
-    config = paper_config("cartpole", "adalam-learned", **{**TINY, "total_steps": 300})
+    config = smoke_config("cartpole", "adalam-learned", **SIZES)
     run(config, tmp_path / "run", log=lambda _: None)
     policy = load_policy(tmp_path / "run")
     state = policy.env.reset(jax.random.PRNGKey(3))

@@ -8,27 +8,14 @@ from pathlib import Path
 import nbformat
 from nbclient import NotebookClient
 
-from autosafe_jax.config import paper_config
+from autosafe_jax.config import smoke_config
 from autosafe_jax.runner import run
 
 NOTEBOOK = Path(__file__).parent.parent / "experiments" / "notebooks" / "policy_demo.ipynb"
 
 
 def test_policy_notebook_executes(tmp_path, monkeypatch):
-    config = paper_config(
-        "cartpole",
-        "autosafe",
-        seeds=1,
-        total_steps=200,
-        chunk_steps=200,
-        eval_every=200,
-        buffer_size=1000,
-        hidden=(16, 16),
-        batch_size=16,
-        warmup_steps=50,
-        eval_episodes=1,
-        episode_length=100,
-    )
+    config = smoke_config("cartpole", "autosafe", eval_episodes=1)
     run_dir = tmp_path / "run"
     run(config, run_dir, log=lambda _: None)
     figure = tmp_path / "lam.png"

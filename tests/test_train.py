@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 
 from autosafe_jax import load_policy
-from autosafe_jax.config import TrainConfig, paper_config
+from autosafe_jax.config import TrainConfig, paper_config, smoke_config
 from autosafe_jax.runner import (
     ConfigMismatchError,
     SeedParallel,
@@ -19,22 +19,9 @@ from autosafe_jax.runner import (
 )
 from autosafe_jax.train import make_train
 
-TINY = dict(
-    total_steps=600,
-    chunk_steps=200,
-    eval_every=200,
-    buffer_size=1000,
-    hidden=(16, 16),
-    batch_size=16,
-    warmup_steps=50,
-    eval_episodes=2,
-    episode_length=100,
-    insert_block=50,
-)
-
 
 def tiny(method: str = "autosafe", **overrides) -> TrainConfig:
-    return paper_config("cartpole", method, **{**TINY, **overrides})
+    return smoke_config("cartpole", method, **{"total_steps": 600, **overrides})
 
 
 @pytest.fixture(scope="module")
@@ -185,14 +172,14 @@ def test_compile_cache_stores_and_reuses_the_chunk(tmp_path):
     code = f"""
 import jax
 from jax._src import monitoring
-from autosafe_jax.config import paper_config
+from autosafe_jax.config import smoke_config
 from autosafe_jax.runner import SeedParallel, enable_compile_cache
 from autosafe_jax.train import make_train
 hits = []
 monitoring.register_event_listener(
     lambda name, **kw: hits.append(name) if name.endswith("cache_hits") else None)
 enable_compile_cache({str(tmp_path / "cache")!r})
-config = paper_config("cartpole", "sac", seeds=1, **{TINY!r})
+config = smoke_config("cartpole", "sac")
 parallel = SeedParallel(make_train(config))
 parallel.compile(parallel.initial_state())
 print("HITS", len(hits))
