@@ -16,17 +16,19 @@ from __future__ import annotations
 
 import argparse
 import json
-import shutil
 import sys
 from pathlib import Path
 
 import numpy as np
 
+from lmi.envelope import atomic_write
+
 RESULT_FILES = ("config.json", "metrics.jsonl", "done.json")
 
 
 def publish_task(task: str, runs: Path, to: Path) -> dict[str, bool]:
-    """Copy each method's result files from ``runs/task`` to ``to/task``.
+    """Copy each method's result files from ``runs/task`` to ``to/task`` (each written
+    atomically, so an interrupted publish never leaves a partial file).
 
     Returns {method: finished}. A method directory without ``metrics.jsonl`` is skipped; a
     previously published ``done.json`` is removed when the source run has none.
@@ -40,7 +42,8 @@ def publish_task(task: str, runs: Path, to: Path) -> dict[str, bool]:
         target.mkdir(parents=True, exist_ok=True)
         for name in RESULT_FILES:
             if (run_dir / name).exists():
-                shutil.copy2(run_dir / name, target / name)
+                data = (run_dir / name).read_bytes()
+                atomic_write(target / name, lambda f, data=data: f.write(data))
             elif (target / name).exists():
                 (target / name).unlink()
         published[run_dir.name] = (run_dir / "done.json").exists()
