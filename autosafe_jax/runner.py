@@ -9,7 +9,8 @@ Run directory layout (``run_dir``)::
     done.json            written when the run finished (a sweep skips such runs)
 
 A killed run resumes from its last checkpoint and ends with results identical to an
-uninterrupted one (the whole state, keys included, is checkpointed; metrics history too).
+uninterrupted one (the whole state, keys included, is checkpointed; metrics history too). It
+may resume on another number of devices: ``restore_checkpoint`` re-lays out the padded seeds.
 """
 
 from __future__ import annotations
@@ -119,6 +120,19 @@ class SeedParallel:
             lambda s: jax.ShapeDtypeStruct(s.shape, s.dtype, sharding=self.sharding), shapes
         )
 
+    def relayout(self, state: Any) -> Any:
+        """Re-pad a state whose leaves have any leading seed count >= ``seeds`` (e.g. one
+        checkpointed on another number of devices) to this layout: keep the real seeds, repeat
+        the last one as padding (as ``seed_keys`` does) and shard it over the devices."""
+        seeds = self.trainer.config.seeds
+
+        def fit(leaf: jax.Array) -> jax.Array:
+            real = jnp.asarray(leaf)[:seeds]
+            extra = jnp.repeat(real[-1:], self.padded - seeds, axis=0)
+            return jax.device_put(jnp.concatenate([real, extra]), self.sharding)
+
+        return jax.tree.map(fit, state)
+
     def compile(self, state: TrainState) -> tuple[Callable, float]:
         """Ahead-of-time compile of one chunk; returns (executable, seconds)."""
         start = time.perf_counter()
@@ -177,6 +191,38 @@ def _manager(run_dir: Path) -> ocp.CheckpointManager:
     return ocp.CheckpointManager((run_dir / "checkpoints").absolute(), options=options)
 
 
+def restore_checkpoint(
+    manager: ocp.CheckpointManager, step: int, parallel: SeedParallel
+) -> tuple[TrainState, dict]:
+    """The TrainState and metadata of checkpoint ``step``, laid out for ``parallel``.
+
+    A checkpoint written with another device count holds another number of padded seeds
+    (5 seeds are 6 on 2 devices, 5 on 1); it is read at its stored size and re-laid out, so a
+    run can resume on a machine with more or fewer devices and continue with the same numbers.
+    """
+    meta = manager.restore(step, args=ocp.args.Composite(meta=ocp.args.JsonRestore()))["meta"]
+    stored = int(meta.get("padded_seeds", parallel.padded))
+    abstract = parallel.abstract_state()
+    if stored != parallel.padded:
+        host = jax.sharding.SingleDeviceSharding(jax.devices()[0])
+        abstract = jax.tree.map(
+            lambda s: jax.ShapeDtypeStruct((stored, *s.shape[1:]), s.dtype, sharding=host),
+            abstract,
+        )
+    try:
+        state = manager.restore(
+            step, args=ocp.args.Composite(state=ocp.args.StandardRestore(abstract))
+        )["state"]
+    except (ValueError, KeyError) as err:
+        raise ValueError(
+            f"checkpoint {step} in {manager.directory} does not match the run's config "
+            f"({parallel.trainer.config.task}/{parallel.trainer.config.method}): {err}"
+        ) from err
+    if stored != parallel.padded:
+        state = parallel.relayout(state)
+    return state, meta
+
+
 def check_config(config: TrainConfig, run_dir: Path) -> None:
     """Write ``config.json`` for a new run; for an existing one, refuse a different config."""
     path = run_dir / "config.json"
@@ -225,17 +271,16 @@ def run(
         state = parallel.initial_state()
         first_chunk = 0
     else:
-        restored = manager.restore(
-            latest,
-            args=ocp.args.Composite(
-                state=ocp.args.StandardRestore(parallel.abstract_state()),
-                meta=ocp.args.JsonRestore(),
-            ),
-        )
-        state, meta = restored["state"], restored["meta"]
+        state, meta = restore_checkpoint(manager, latest, parallel)
         history = meta["history"]
         first_chunk = latest + 1
-        log(f"[{config.task}/{config.method}] resuming after chunk {latest} from {run_dir}")
+        layout = ""
+        if meta.get("padded_seeds", parallel.padded) != parallel.padded:
+            layout = (
+                f" (checkpoint held {meta['padded_seeds']} padded seeds; re-laid out as "
+                f"{parallel.padded} on {parallel.num_devices} device(s))"
+            )
+        log(f"[{config.task}/{config.method}] resuming after chunk {latest} from {run_dir}{layout}")
 
     compiled, compile_s = parallel.compile(state)
     log(

@@ -6,6 +6,7 @@ import json
 
 import jax
 import numpy as np
+import orbax.checkpoint as ocp
 import pytest
 
 from autosafe_jax import load_policy
@@ -15,6 +16,7 @@ from autosafe_jax.runner import (
     SeedParallel,
     TrainingDivergedError,
     read_metrics,
+    restore_checkpoint,
     run,
 )
 from autosafe_jax.train import make_train
@@ -104,6 +106,55 @@ def test_resume_equals_uninterrupted_and_skips_finished(tmp_path):
 
     with pytest.raises(ConfigMismatchError, match=r"gamma: stored 0.99 vs requested 0.9"):
         run(tiny(seeds=2, gamma=0.9), split)
+
+
+def test_resume_on_another_device_count_keeps_every_seeds_state(tmp_path):
+    """A checkpoint from 2 devices (3 seeds padded to 4) resumes here on 1 device (3 seeds)."""
+    import os
+    import subprocess
+    import sys
+
+    config = tiny(seeds=3)
+    split = tmp_path / "split"
+    saved = str(tmp_path / "saved.npz")
+    first_chunk = (
+        "import json, sys\n"
+        "from autosafe_jax.config import TrainConfig\n"
+        "from autosafe_jax.runner import run\n"
+        "config = TrainConfig.from_dict(json.loads(sys.argv[1]))\n"
+        "run(config, sys.argv[2], log=lambda _: None, max_chunks=1)\n"
+        "import jax, numpy as np, orbax.checkpoint as ocp\n"
+        "from autosafe_jax.runner import SeedParallel, restore_checkpoint\n"
+        "from autosafe_jax.train import make_train\n"
+        "manager = ocp.CheckpointManager(sys.argv[2] + '/checkpoints')\n"
+        "state, _ = restore_checkpoint(manager, 0, SeedParallel(make_train(config)))\n"
+        "np.savez(sys.argv[3], *[np.asarray(x) for x in jax.tree.leaves(state)])\n"
+    )
+    env = {**os.environ, "XLA_FLAGS": "--xla_force_host_platform_device_count=2"}
+    subprocess.run(
+        [sys.executable, "-c", first_chunk, json.dumps(config.to_dict()), str(split), saved],
+        check=True,
+        env=env,
+        timeout=300,
+    )
+    assert len(jax.local_devices()) == 1
+    written = read_metrics(split)
+    with np.load(saved) as npz:
+        stored = [npz[f"arr_{i}"] for i in range(len(npz.files))]
+    parallel = SeedParallel(make_train(config))
+    manager = ocp.CheckpointManager((split / "checkpoints").absolute())
+    state, meta = restore_checkpoint(manager, 0, parallel)
+    manager.close()
+    assert meta["padded_seeds"] == 4 and parallel.padded == 3
+    # The real seeds come back unchanged, whatever the layout they were written in.
+    for got, want in zip(jax.tree.leaves(state), stored, strict=True):
+        assert want.shape[0] == 4 and np.array_equal(np.asarray(got), want[:3])
+
+    lines: list[str] = []
+    rest = run(config, split, log=lines.append)
+    assert any("re-laid out as 3 on 1 device" in line for line in lines), lines
+    assert rest[: len(written)] == written and len(rest) == 3 * config.num_chunks
+    assert all(np.isfinite(row["eval_return"]) for row in rest)
 
 
 def test_nan_stops_the_run_naming_seed_step_and_quantity(tmp_path):
