@@ -191,6 +191,24 @@ def _manager(run_dir: Path) -> ocp.CheckpointManager:
     return ocp.CheckpointManager((run_dir / "checkpoints").absolute(), options=options)
 
 
+def without_empty(tree: Any) -> Any:
+    """``tree`` with its zero-size leaves (e.g. MJX's ``act`` of a robot without activation
+    states, shape (seeds, 0)) replaced by None: orbax refuses to save zero-size arrays."""
+    return jax.tree.map(lambda x: None if math.prod(x.shape) == 0 else x, tree)
+
+
+def with_empty(abstract: Any, restored: Any) -> Any:
+    """Undo ``without_empty``: zeros of ``abstract``'s shape, dtype and sharding where
+    ``restored`` holds None."""
+
+    def fill(spec: Any, value: Any) -> Any:
+        if value is not None:
+            return value
+        return jax.device_put(jnp.zeros(spec.shape, spec.dtype), spec.sharding)
+
+    return jax.tree.map(fill, abstract, restored)
+
+
 def restore_checkpoint(
     manager: ocp.CheckpointManager, step: int, parallel: SeedParallel
 ) -> tuple[TrainState, dict]:
@@ -211,8 +229,9 @@ def restore_checkpoint(
         )
     try:
         state = manager.restore(
-            step, args=ocp.args.Composite(state=ocp.args.StandardRestore(abstract))
+            step, args=ocp.args.Composite(state=ocp.args.StandardRestore(without_empty(abstract)))
         )["state"]
+        state = with_empty(abstract, state)
     except (ValueError, KeyError) as err:
         raise ValueError(
             f"checkpoint {step} in {manager.directory} does not match the run's config "
@@ -308,7 +327,7 @@ def run(
         manager.save(
             chunk,
             args=ocp.args.Composite(
-                state=ocp.args.StandardSave(state),
+                state=ocp.args.StandardSave(without_empty(state)),
                 policy=ocp.args.StandardSave(state.agent.actor_params),
                 **method_item,
                 meta=ocp.args.JsonSave(

@@ -5,6 +5,7 @@ from __future__ import annotations
 import json
 
 import jax
+import jax.numpy as jnp
 import numpy as np
 import orbax.checkpoint as ocp
 import pytest
@@ -18,6 +19,8 @@ from autosafe_jax.runner import (
     read_metrics,
     restore_checkpoint,
     run,
+    with_empty,
+    without_empty,
 )
 from autosafe_jax.train import make_train
 
@@ -155,6 +158,25 @@ def test_resume_on_another_device_count_keeps_every_seeds_state(tmp_path):
     assert any("re-laid out as 3 on 1 device" in line for line in lines), lines
     assert rest[: len(written)] == written and len(rest) == 3 * config.num_chunks
     assert all(np.isfinite(row["eval_return"]) for row in rest)
+
+
+def test_zero_size_leaves_survive_a_checkpoint(tmp_path):
+    """MJX data carries zero-size arrays (``act`` of a robot without activations), which orbax
+    cannot write: they are left out on save and rebuilt from the abstract state on restore."""
+    state = {"act": jnp.zeros((3, 0)), "qpos": jnp.arange(6.0).reshape(3, 2)}
+    manager = ocp.CheckpointManager(tmp_path, options=ocp.CheckpointManagerOptions(create=True))
+    manager.save(0, args=ocp.args.Composite(state=ocp.args.StandardSave(without_empty(state))))
+    manager.wait_until_finished()
+    abstract = jax.tree.map(
+        lambda x: jax.ShapeDtypeStruct(x.shape, x.dtype, sharding=x.sharding), state
+    )
+    restored = manager.restore(
+        0, args=ocp.args.Composite(state=ocp.args.StandardRestore(without_empty(abstract)))
+    )["state"]
+    manager.close()
+    assert restored["act"] is None
+    back = with_empty(abstract, restored)
+    assert back["act"].shape == (3, 0) and np.array_equal(back["qpos"], state["qpos"])
 
 
 def test_nan_stops_the_run_naming_seed_step_and_quantity(tmp_path):
