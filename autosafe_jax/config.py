@@ -127,7 +127,9 @@ TASK_DEFAULTS: dict[str, dict[str, Any]] = {
         episode_length=1000,
         warmup_actions="policy",  # not in Table 2: see TrainConfig.warmup_actions
     ),
-    "quadruped": dict(buffer_size=5_000_000, alpha=0.005, total_steps=500_000, episode_length=3000),
+    # Table 2 lists a 5e6 buffer for 5e5 steps: a FIFO buffer larger than the run never wraps,
+    # so 5e5 trains identically, without 9 GB of RAM (6 padded seeds) and of every checkpoint.
+    "quadruped": dict(buffer_size=500_000, alpha=0.005, total_steps=500_000, episode_length=3000),
 }
 
 

@@ -48,3 +48,4 @@ def make(name: str, **overrides: Any) -> SafeEnv:
 register("cartpole", "envs_mjx.cartpole:CartPole")
 register("glucose", "envs_mjx.glucose:Glucose")
 register("quadrotor", "envs_mjx.quadrotor:Quadrotor")
+register("quadruped", "envs_mjx.quadruped:Quadruped")

@@ -20,6 +20,7 @@ import numpy as np
 
 import envs_mjx
 from envs_mjx.common import safe_rollout
+from lmi.envelope import atomic_write
 
 
 def single_coordinate_limits(
@@ -139,7 +140,7 @@ def main(argv: list[str] | None = None) -> Path:
     fig.tight_layout()
     out = args.out or Path("docs/images") / f"{args.task}.png"
     out.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(out, dpi=110)
+    atomic_write(Path(out), lambda f: fig.savefig(f, format="png", dpi=110))
     plt.close(fig)
     print(f"wrote {out}")
     return out

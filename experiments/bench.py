@@ -12,7 +12,11 @@ insert, one SAC update per env step, and the chunk's closing evaluation).
 Sections (``--only``): ``flops`` (XLA cost analysis of one SAC update, and the update alone
 timed in a scan), ``peak`` (matmul throughput at the update's shapes on 1 and 2 devices),
 ``headline`` (cart-pole, paper sizes, ``--seeds``), ``scaling`` (seeds x buffer sizes) and
-``tasks`` (compile time and 1-seed throughput of every task at its own buffer size).
+``tasks`` (compile time and 1-seed throughput of every task at its own buffer size) and
+``quadruped`` (the quadruped step alone, controller QP + MJX physics, for 1 and ``--seeds``
+environments; the training loop for 1 and ``--seeds`` seeds at the sweep's 10^4-step chunk,
+whose closing 3000-step evaluation is a large part of the quadruped's time; and what the
+paper's budget takes).
 """
 
 from __future__ import annotations
@@ -30,7 +34,7 @@ from datetime import datetime, timezone
 from pathlib import Path
 from typing import Any
 
-SECTIONS = ("flops", "peak", "headline", "scaling", "tasks")
+SECTIONS = ("flops", "peak", "headline", "scaling", "tasks", "quadruped")
 MATMUL_SHAPES = {  # name: (lhs, rhs, contraction) for the dense layers of width 256, batch 128
     "fwd (128,256)@(256,256)": "fwd",
     "bwd-input (128,256)@(256,256)^T": "bwd_input",
@@ -96,6 +100,7 @@ def train_point(spec: dict[str, Any]) -> dict[str, Any]:
     )
     if spec.get("buffer_size"):
         overrides["buffer_size"] = spec["buffer_size"]
+    overrides.update({k: spec[k] for k in ("eval_episodes", "episode_length") if k in spec})
     config = paper_config(spec["task"], spec["method"], **overrides)
     parallel = SeedParallel(make_train(config))
     state = jax.block_until_ready(parallel.initial_state())
@@ -129,6 +134,40 @@ def train_point(spec: dict[str, Any]) -> dict[str, Any]:
         "baseline_rss_mb": baseline,
         "peak_rss_mb": peak_rss_mb(),
         "executable_memory": memory_stats(compiled),
+    }
+
+
+def env_step_point(spec: dict[str, Any]) -> dict[str, Any]:
+    """Compile and time a jitted ``lax.scan`` of ``steps`` control steps of ``batch`` vmapped
+    environments of ``task`` under a zero action (the environment alone, no learning)."""
+    import jax
+    import jax.numpy as jnp
+
+    from envs_mjx import make
+
+    env = make(spec["task"])
+    zero = jnp.zeros(int(env.action_size))
+
+    def one(rng: jax.Array) -> jax.Array:
+        def body(state: Any, _: Any) -> tuple[Any, None]:
+            return env.step(state, zero), None
+
+        final, _ = jax.lax.scan(body, env.reset(rng), None, length=spec["steps"])
+        return final.obs
+
+    fn = jax.jit(jax.vmap(one))
+    rngs = jax.random.split(jax.random.PRNGKey(0), spec["batch"])
+    start = time.perf_counter()
+    compiled = fn.lower(rngs).compile()
+    compile_s = time.perf_counter() - start
+    jax.block_until_ready(compiled(rngs))
+    run_s = _timed(lambda: compiled(rngs))
+    log(f"{spec['task']} step x {spec['batch']}: {spec['batch'] * spec['steps'] / run_s:.0f}/s")
+    return {
+        **spec,
+        "compile_s": compile_s,
+        "run_s": run_s,
+        "env_steps_per_s": spec["batch"] * spec["steps"] / run_s,
     }
 
 
@@ -264,7 +303,12 @@ def peak_point(spec: dict[str, Any]) -> dict[str, Any]:
     return {**spec, "by_devices": results}
 
 
-WORKERS = {"train": train_point, "flops": flops_point, "peak": peak_point}
+WORKERS = {
+    "train": train_point,
+    "flops": flops_point,
+    "peak": peak_point,
+    "env_step": env_step_point,
+}
 
 
 def run_worker(spec: dict[str, Any]) -> None:
@@ -413,7 +457,44 @@ def report(result: dict[str, Any]) -> str:
                 f"\n{name}:\n"
                 + format_table(TRAIN_HEADERS, train_rows(result[name], update_flops, peak))
             )
+    if result.get("quadruped"):
+        parts.append(quadruped_report(result["quadruped"], update_flops, peak))
     return "\n".join(parts)
+
+
+def paper_budget_hours(point: dict[str, Any], methods: int) -> float | None:
+    """Hours for ``methods`` runs of the task's paper budget at a training point's rate."""
+    from autosafe_jax.config import paper_config
+
+    if "error" in point:
+        return None
+    total = paper_config(point["task"]).total_steps * point["seeds"]
+    return methods * total / point["seed_steps_per_s"] / 3600.0
+
+
+def quadruped_report(section: dict[str, Any], flops: float | None, peak: dict | None) -> str:
+    """The quadruped's env-step table, training table and paper-budget estimate."""
+    from autosafe_jax.config import paper_config
+
+    rows = [
+        [p["batch"], p.get("compile_s"), p.get("env_steps_per_s", "error")]
+        for p in section["env_step"]
+    ]
+    lines = [
+        "\nquadruped step alone (controller QP + 2 MJX substeps, 1 device):",
+        format_table(["environments", "compile s", "env-steps/s"], rows),
+        f"\nquadruped training loop (chunk {section['train'][0].get('chunk_steps')} steps):",
+        format_table(TRAIN_HEADERS, train_rows(section["train"], flops, peak)),
+    ]
+    for p in section["train"]:
+        hours = paper_budget_hours(p, 1)
+        if hours is not None:
+            lines.append(
+                f"{p['seeds']} seed(s) x {paper_config(p['task']).total_steps:.0e} steps (the "
+                f"paper's budget per seed): {hours:.1f} h per method, {7 * hours:.1f} h for the 7 "
+                "paper methods"
+            )
+    return "\n".join(lines)
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -449,6 +530,15 @@ def build_parser() -> argparse.ArgumentParser:
     )
     parser.add_argument("--method", default="autosafe", help="method trained (default autosafe)")
     parser.add_argument(
+        "--quadruped-chunk-steps",
+        type=int,
+        default=10_000,
+        help="env steps per timed quadruped chunk (default 10000, the sweep's)",
+    )
+    parser.add_argument(
+        "--env-steps", type=int, default=1000, help="steps per timed env-step scan (default 1000)"
+    )
+    parser.add_argument(
         "--devices", type=int, default=2, help="host devices for multi-seed points (default 2)"
     )
     parser.add_argument("--matmul-reps", type=int, default=2000, help="matmuls per timed peak call")
@@ -473,6 +563,7 @@ def apply_quick(args: argparse.Namespace) -> None:
     args.chunk_steps, args.warm_chunks, args.timed_chunks = 100, 1, 1
     args.tasks = args.tasks or "cartpole"
     args.matmul_reps, args.update_reps = 20, 10
+    args.quadruped_chunk_steps, args.env_steps = 100, 20
 
 
 def run_sections(args: argparse.Namespace) -> dict[str, Any]:
@@ -494,8 +585,10 @@ def run_sections(args: argparse.Namespace) -> dict[str, Any]:
     result: dict[str, Any] = {"meta": machine_meta(args)}
     cache: dict[str, dict] = {}
 
-    def train(seeds: int, buffer: int | None, task: str = "cartpole") -> dict[str, Any]:
-        spec = dict(base, task=task, seeds=seeds, buffer_size=buffer)
+    def train(
+        seeds: int, buffer: int | None, task: str = "cartpole", **extra: Any
+    ) -> dict[str, Any]:
+        spec = dict(base, task=task, seeds=seeds, buffer_size=buffer, **extra)
         tag = json.dumps(spec, sort_keys=True)
         if tag not in cache:
             log(f"training point: task={task} seeds={seeds} buffer={buffer or 'paper'}")
@@ -517,6 +610,17 @@ def run_sections(args: argparse.Namespace) -> dict[str, Any]:
         result["scaling"] = [train(s, b) for b in buffers for s in parse_ints(args.scale_seeds)]
     if "tasks" in sections:
         result["tasks"] = [train(1, 1000 if args.quick else None, task) for task in tasks]
+    if "quadruped" in sections:
+        counts = sorted({1, max(parse_ints(args.seeds))})
+        steps = dict(kind="env_step", task="quadruped", steps=args.env_steps)
+        log("quadruped step alone")
+        chunk = dict(chunk_steps=args.quadruped_chunk_steps)
+        if args.quick:
+            chunk.update(eval_episodes=1, episode_length=50)
+        result["quadruped"] = {
+            "env_step": [measure(dict(steps, batch=b), 1) for b in counts],
+            "train": [train(s, 1000 if args.quick else None, "quadruped", **chunk) for s in counts],
+        }
     return result
 
 

@@ -59,3 +59,28 @@ def test_helpers():
     args = bench.build_parser().parse_args(["--quick"])
     bench.apply_quick(args)
     assert args.chunk_steps % 50 == 0 and args.tasks == "cartpole"
+
+
+def test_quadruped_report_and_paper_budget():
+    point = {
+        "task": "quadruped",
+        "seeds": 5,
+        "buffer_size": 500_000,
+        "devices": 2,
+        "padded_seeds": 6,
+        "compile_s": 60.0,
+        "steps_per_s_per_seed": 50.0,
+        "seed_steps_per_s": 250.0,
+        "peak_rss_mb": 3000.0,
+        "chunk_steps": 10_000,
+    }
+    # 5e5 steps x 5 seeds at 250 seed-steps/s: 10^4 s per method.
+    assert abs(bench.paper_budget_hours(point, 1) - 1e4 / 3600) < 1e-9
+    assert bench.paper_budget_hours({**point, "error": "exit 1"}, 1) is None
+    section = {
+        "env_step": [{"batch": 1, "compile_s": 40.0, "env_steps_per_s": 900.0}],
+        "train": [point],
+    }
+    text = bench.quadruped_report(section, None, None)
+    assert "5 seed(s) x 5e+05 steps" in text and "900" in text
+    assert "2.8 h per method, 19.4 h for the 7 paper methods" in text

@@ -1,0 +1,103 @@
+"""Top-down picture of one quadruped episode over its terrain with zones A and B.
+
+``python -m envs_mjx.quadruped_plot [--out docs/images/quadruped_delivery.png] [--seed N]``:
+one 15-s episode on a random block terrain under a scripted navigator (``navigator_action``:
+the envelope action ``K e`` plus a yaw-rate command towards the current goal), the trunk's x-y
+path coloured by phase over the heightfield.
+"""
+
+from __future__ import annotations
+
+import argparse
+from pathlib import Path
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from envs_mjx.quadruped import (
+    HFIELD_CENTRE,
+    HFIELD_ELEVATION,
+    HFIELD_NCOL,
+    HFIELD_NROW,
+    HFIELD_SIZE,
+    current_goal,
+    wrap_angle,
+)
+
+
+def navigator_action(state, gain: jax.Array, params) -> jax.Array:
+    """(6,) ``K e`` plus ``alpha_z = 10 * bearing error`` (the controller's yaw-rate damping of
+    10/s turns that into a yaw rate equal to the bearing error, clipped by the action limit)."""
+    obs = state.obs
+    goal = current_goal(state.info["phase"], params)
+    rel = goal - obs[0:3]
+    err = wrap_angle(jnp.arctan2(rel[1], rel[0]) - obs[5])
+    return (gain @ state.safety_state).at[5].add(10.0 * jnp.clip(err, -0.5, 0.5))
+
+
+def rollout(seed: int = 0):
+    """x-y path (T, 2), phases (T,), violations (T,) and the heightfield (nrow, ncol) in m."""
+    from envs_mjx import make
+    from lmi.envelope import load_envelope
+
+    env = make("quadruped")
+    gain = jnp.asarray(load_envelope("quadruped").K, jnp.float32)
+    params = env.params
+
+    def run(rng):
+        state = env.reset(rng)
+
+        def body(s, _):
+            nxt = env.step(s, navigator_action(s, gain, params))
+            return nxt, (nxt.obs[0:2], nxt.info["phase"], nxt.violation)
+
+        _, out = jax.lax.scan(body, state, None, length=env.episode_length)
+        return state.info["hfield"], out
+
+    hfield, (xy, phase, viol) = jax.jit(run)(jax.random.PRNGKey(seed))
+    heights = (np.asarray(hfield).reshape(HFIELD_NROW, HFIELD_NCOL) - 0.5) * HFIELD_ELEVATION
+    return np.asarray(xy), np.asarray(phase), np.asarray(viol), heights, params
+
+
+def main(argv: list[str] | None = None) -> None:
+    p = argparse.ArgumentParser(description=__doc__)
+    p.add_argument("--out", default="docs/images/quadruped_delivery.png")
+    p.add_argument("--seed", type=int, default=0)
+    args = p.parse_args(argv)
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    xy, phase, viol, heights, params = rollout(args.seed)
+    extent = (
+        HFIELD_CENTRE[0] - HFIELD_SIZE[0],
+        HFIELD_CENTRE[0] + HFIELD_SIZE[0],
+        HFIELD_CENTRE[1] - HFIELD_SIZE[1],
+        HFIELD_CENTRE[1] + HFIELD_SIZE[1],
+    )
+    fig, ax = plt.subplots(figsize=(8, 5.5))
+    im = ax.imshow(100 * heights, origin="lower", extent=extent, cmap="gray", alpha=0.8)
+    fig.colorbar(im, ax=ax, label="terrain height (cm)")
+    for k, colour in ((0, "tab:blue"), (1, "tab:orange"), (2, "tab:green")):
+        sel = phase == k
+        ax.plot(xy[sel, 0], xy[sel, 1], ".", ms=1.5, color=colour, label=f"phase {k}")
+    for name, centre, colour in (("A", params.goal_a, "blue"), ("B", params.goal_b, "gold")):
+        ax.add_patch(plt.Circle(centre, params.zone_radius, color=colour, alpha=0.5))
+        ax.annotate(name, centre, ha="center", va="center", fontsize=14)
+    ax.set(xlabel="x (m)", ylabel="y (m)", xlim=(-1.0, 4.5), ylim=(-2, 2), aspect="equal")
+    ax.set_title(
+        f"quadruped, 15 s under K e + yaw navigator: {int(viol.sum())} violations, "
+        f"final phase {int(phase[-1])}"
+    )
+    ax.legend(loc="upper left")
+    fig.tight_layout()
+    from lmi.envelope import atomic_write
+
+    atomic_write(Path(args.out), lambda f: fig.savefig(f, format="png", dpi=120))
+    print(f"saved {args.out}; final phase {int(phase[-1])}, violations {int(viol.sum())}")
+
+
+if __name__ == "__main__":
+    main()
