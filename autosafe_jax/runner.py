@@ -216,7 +216,8 @@ def restore_checkpoint(
 
     A checkpoint written with another device count holds another number of padded seeds
     (5 seeds are 6 on 2 devices, 5 on 1); it is read at its stored size and re-laid out, so a
-    run can resume on a machine with more or fewer devices and continue with the same numbers.
+    run can resume on a machine with more or fewer devices from every seed's exact state (later
+    chunks then follow the new layout's kernels, which are not bit-identical to the old ones).
     """
     meta = manager.restore(step, args=ocp.args.Composite(meta=ocp.args.JsonRestore()))["meta"]
     stored = int(meta.get("padded_seeds", parallel.padded))

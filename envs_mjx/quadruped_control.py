@@ -162,6 +162,11 @@ def body_state(qpos: jax.Array, qvel: jax.Array) -> BodyState:
     )
 
 
+def yaw_rate(body: BodyState) -> jax.Array:
+    """() the trunk's turn rate about the world vertical, rad/s."""
+    return (body.rot @ body.omega)[2]
+
+
 def heading_velocity(body: BodyState) -> jax.Array:
     """(3,) trunk velocity in the heading frame (world rotated by yaw): forward, left, up."""
     return rot_z(body.euler[2]).T @ body.vel
@@ -275,15 +280,15 @@ def desired_acceleration(body: BodyState, action: jax.Array, cp: ControlParams) 
             action[5] - KD_YAW * w[2],
         ]
     )
-    # The angular PD acts about the trunk's own axes (omega is body-frame); the force QP works
-    # in world axes, so rotate it there: a roll correction must stay a roll correction after
-    # the robot has turned (without this, any yaw rate tipped the robot over after ~1 rad).
     # The heading frame turns with the robot: for its velocity to change by ``lin_heading``
     # the world acceleration needs the transport term yaw_rate x v too (the centripetal
     # acceleration of a turn). Without it a turning robot's request is a straight line, which
     # the disturbance observer then enforces against the PD on vy.
-    yaw_rate = (body.rot @ w)[2]
-    lin_heading = lin_heading + jnp.stack([-yaw_rate * v[1], yaw_rate * v[0], 0.0])
+    turn = yaw_rate(body)
+    lin_heading = lin_heading + jnp.stack([-turn * v[1], turn * v[0], 0.0])
+    # The angular PD acts about the trunk's own axes (omega is body-frame); the force QP works
+    # in world axes, so rotate it there: a roll correction must stay a roll correction after
+    # the robot has turned (without this, any yaw rate tipped the robot over after ~1 rad).
     return jnp.concatenate([rot_z(body.euler[2]) @ lin_heading, body.rot @ ang])
 
 
@@ -400,8 +405,8 @@ def swing_targets(
     hips_h = (rot_rp @ jnp.asarray(HIPS).T).T  # (4, 3) hips in the heading frame
     # Each hip moves at the trunk's velocity plus the yaw rate's share (wz x r_hip): while the
     # body turns the hips sweep sideways, and footholds that ignore it tip the trunk over.
-    yaw_rate = (body.rot @ body.omega)[2]
-    v_hips = v[None, :2] + yaw_rate * jnp.stack([-hips_h[:, 1], hips_h[:, 0]], axis=1)  # (4, 2)
+    sweep = jnp.stack([-hips_h[:, 1], hips_h[:, 0]], axis=1)  # (4, 2) z x r_hip
+    v_hips = v[None, :2] + yaw_rate(body) * sweep  # (4, 2)
     t_stance = 0.5 * cp.period
     v_ref = jnp.stack([cp.vx_ref, 0.0])
     touchdown = v_hips * t_stance / 2.0 + cp.raibert * (v[None, :2] - v_ref)
