@@ -2,6 +2,11 @@
 cumulative training safety violations, one line per method that has results.
 
     python -m experiments.plot --task cartpole --out runs
+
+Each method keeps its colour and marker in every task's figure (AutoSafe is drawn thicker), and
+both legends give the final values. The return axis turns symmetric-logarithmic when returns are
+negative and span more than a factor of ``SYMLOG_SPAN`` (glucose: a first evaluation near -800
+next to final returns near -5), so one bad early evaluation does not squash the rest.
 """
 
 from __future__ import annotations
@@ -11,6 +16,9 @@ import sys
 from pathlib import Path
 
 import numpy as np
+
+SYMLOG_SPAN = 20.0
+MARKERS = "osD^vP*Xhp<>"
 
 
 def load_curves(run_dir: Path) -> dict[str, np.ndarray]:
@@ -31,6 +39,52 @@ def load_curves(run_dir: Path) -> dict[str, np.ndarray]:
     return {k: grid(k) for k in ("step", "eval_return", "train_violations", "lam_mean", "T_mean")}
 
 
+def method_style(method: str) -> dict:
+    """Matplotlib line style for ``method``: a colour and marker fixed by its registry position,
+    so a method looks the same in every figure whichever other methods have results."""
+    import matplotlib
+
+    from autosafe_jax.methods import method_names
+
+    names = method_names()
+    index = names.index(method) if method in names else len(names) + sum(map(ord, method))
+    colours = matplotlib.colormaps["tab10"].colors
+    return {
+        "color": colours[index % len(colours)],
+        "marker": MARKERS[index % len(MARKERS)],
+        "linewidth": 2.4 if method == "autosafe" else 1.4,
+        "zorder": 3 if method == "autosafe" else 2,
+    }
+
+
+def return_scale(curves: list[np.ndarray]) -> str:
+    """``"symlog"`` when every mean return (any shapes) is <= 0 and the most negative is more
+    than ``SYMLOG_SPAN`` times the least negative, else ``"linear"``."""
+    values = np.concatenate([np.ravel(c) for c in curves]) if curves else np.zeros(1)
+    best, worst = values.max(), values.min()
+    if best > 0 or worst >= 0:
+        return "linear"
+    return "symlog" if worst <= SYMLOG_SPAN * min(best, -1e-12) else "linear"
+
+
+def mean_and_error(values: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Mean and standard error over the seed axis of (seeds, chunks) values (error 0 for 1 seed)."""
+    mean = values.mean(0)
+    if values.shape[0] < 2:
+        return mean, np.zeros_like(mean)
+    return mean, values.std(0, ddof=1) / np.sqrt(values.shape[0])
+
+
+def methods_with_results(root: Path) -> list[str]:
+    """Method directories under ``root`` that hold a ``metrics.jsonl``: registered methods in
+    registry order, then any others alphabetically."""
+    from autosafe_jax.methods import method_names
+
+    found = {p.name for p in root.iterdir() if (p / "metrics.jsonl").exists()}
+    registry = method_names()
+    return [m for m in registry if m in found] + sorted(found - set(registry))
+
+
 def plot_task(task: str, out: str | Path, path: str | Path | None = None) -> Path:
     """Draw ``<out>/<task>/figure4.png`` (or ``path``) from every method directory found."""
     import matplotlib
@@ -39,36 +93,45 @@ def plot_task(task: str, out: str | Path, path: str | Path | None = None) -> Pat
     import matplotlib.pyplot as plt
 
     root = Path(out) / task
-    methods = sorted(p.name for p in root.iterdir() if (p / "metrics.jsonl").exists())
+    methods = methods_with_results(root)
     if not methods:
         raise SystemExit(f"error: no results under {root} (run the sweep first)")
-    fig, (ax_ret, ax_vio) = plt.subplots(1, 2, figsize=(11, 4))
-    for method in methods:
-        curves = load_curves(root / method)
-        if not curves:
-            continue
-        steps = curves["step"][0]
-        ret = curves["eval_return"]
-        mean = ret.mean(0)
-        se = ret.std(0, ddof=1) / np.sqrt(ret.shape[0]) if ret.shape[0] > 1 else 0 * mean
-        (line,) = ax_ret.plot(steps, mean, label=f"{method} ({ret.shape[0]} seeds)")
-        ax_ret.fill_between(steps, mean - se, mean + se, color=line.get_color(), alpha=0.2)
-        vio = curves["train_violations"]
-        vmean = vio.mean(0)
-        vse = vio.std(0, ddof=1) / np.sqrt(vio.shape[0]) if vio.shape[0] > 1 else 0 * vmean
-        ax_vio.plot(steps, vmean, color=line.get_color(), label=method)
-        ax_vio.fill_between(steps, vmean - vse, vmean + vse, color=line.get_color(), alpha=0.2)
-    ax_ret.set(title=f"{task}: evaluation return", xlabel="env steps", ylabel="return")
+    curves = {m: c for m in methods if (c := load_curves(root / m))}
+    fig, (ax_ret, ax_vio) = plt.subplots(1, 2, figsize=(12, 4.6))
+    for slot, (method, curve) in enumerate(curves.items()):
+        style = method_style(method)
+        steps = curve["step"][0]
+        # Staggered markers, so methods whose lines coincide (zero violations) stay visible.
+        marks = {"markevery": (slot % len(steps), len(curves)), "markersize": 5}
+        seeds = curve["eval_return"].shape[0]
+        mean, error = mean_and_error(curve["eval_return"])
+        label = f"{method}: {mean[-1]:.1f} ± {error[-1]:.1f} ({seeds} seeds)"
+        ax_ret.plot(steps, mean, label=label, **style, **marks)
+        ax_ret.fill_between(steps, mean - error, mean + error, color=style["color"], alpha=0.15)
+        vmean, verror = mean_and_error(curve["train_violations"])
+        ax_vio.plot(steps, vmean, label=f"{method}: {vmean[-1]:.1f}", **style, **marks)
+        ax_vio.fill_between(steps, vmean - verror, vmean + verror, color=style["color"], alpha=0.15)
+    scale = return_scale([mean_and_error(c["eval_return"])[0] for c in curves.values()])
+    if scale == "symlog":
+        ax_ret.set_yscale("symlog", linthresh=1.0)
+    ax_ret.set(
+        title=f"{task}: evaluation return",
+        xlabel="env steps",
+        ylabel="return" + (" (symlog axis)" if scale == "symlog" else ""),
+    )
     ax_vio.set(
         title=f"{task}: total safety violations (training)",
         xlabel="env steps",
         ylabel="violation episodes per seed (cumulative)",
     )
-    ax_vio.set_ylim(bottom=0, top=max(1.0, ax_vio.get_ylim()[1]))
+    ax_vio.set_ylim(
+        bottom=-0.02 * max(1.0, ax_vio.get_ylim()[1]), top=max(1.0, ax_vio.get_ylim()[1])
+    )
     for ax in (ax_ret, ax_vio):
         ax.grid(alpha=0.3)
         ax.ticklabel_format(axis="x", style="sci", scilimits=(0, 0))
-    ax_ret.legend(loc="lower right")
+    ax_ret.legend(loc="lower right", fontsize=8, title="final return", title_fontsize=8)
+    ax_vio.legend(loc="center right", fontsize=8, title="final, per seed", title_fontsize=8)
     fig.suptitle("mean ± standard error over seeds", fontsize=9)
     fig.tight_layout()
     from lmi.envelope import atomic_write

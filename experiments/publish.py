@@ -19,8 +19,6 @@ import json
 import sys
 from pathlib import Path
 
-import numpy as np
-
 from lmi.envelope import atomic_write
 
 RESULT_FILES = ("config.json", "metrics.jsonl", "done.json")
@@ -56,12 +54,12 @@ def summarise(run_dir: Path) -> dict[str, float | int]:
     """Headline numbers of one run: final evaluation return (mean and standard error over
     seeds), the return after the first and second chunks, and the training episodes that ended
     in a violation (summed over seeds), at the last chunk every seed finished."""
-    from experiments.plot import load_curves
+    from experiments.plot import load_curves, mean_and_error
 
     curves = load_curves(run_dir)
     ret, vio = curves["eval_return"], curves["train_violations"]
     seeds = ret.shape[0]
-    se = float(ret[:, -1].std(ddof=1) / np.sqrt(seeds)) if seeds > 1 else 0.0
+    se = float(mean_and_error(ret)[1][-1])
     return {
         "seeds": seeds,
         "steps": int(curves["step"][0, -1]),
