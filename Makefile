@@ -10,7 +10,8 @@ METHODS ?=
 STEPS   ?=
 OUT     ?= runs
 
-# Two host devices so that both CPU cores work on the seed axis (sweep and bench only).
+# Two host devices so that both CPU cores work on the seed axis (the benches; the sweep's
+# --devices defaults to the same 2).
 HOST_DEVICES ?= --xla_force_host_platform_device_count=2
 
 .PHONY: install test lint sweep plot publish bench bench-peer envelopes verify-envelopes show clean
@@ -31,7 +32,7 @@ lint: $(STAMP)
 	$(VENV)/bin/ruff format --check .
 
 sweep: $(STAMP)
-	XLA_FLAGS="$(HOST_DEVICES) $(XLA_FLAGS)" $(PY) -m experiments.sweep --task $(TASK) --seeds $(SEEDS) \
+	$(PY) -m experiments.sweep --task $(TASK) --seeds $(SEEDS) \
 		$(if $(METHODS),--methods $(METHODS)) $(if $(STEPS),--steps $(STEPS)) --out $(OUT)
 
 plot: $(STAMP)

@@ -270,9 +270,9 @@ def adalam_learned_update(state: MethodState, ctx: MethodContext, lr: float = LA
 
 def make_adalam(rule: str) -> dict[str, Any]:
     """The Method fields of AdaLam with update ``rule`` in {linear, exp, learned}."""
+    if rule not in ("linear", "exp", "learned"):
+        raise ValueError(f"unknown AdaLam update rule {rule!r}; valid: linear, exp, learned")
     learned = rule == "learned"
-    if not learned:
-        adalam_schedule(jnp.float32(0.0), rule)  # validates the rule name
 
     def lam_of(state: MethodState, progress: jax.Array) -> jax.Array:
         return state["lam"] if learned else adalam_schedule(progress, rule)

@@ -21,6 +21,19 @@ from autosafe_jax.methods import method_names
 # The methods of the paper's Figure 4; the CBF filter (App. E.5), the AdaLam variants (E.3) and
 # the temperature ablations (E.2) run when named in --methods.
 PAPER_METHODS = ("sac", "autosafe", "simplex", "adalam", "residual", "lyapunov", "lagrangian")
+DEFAULT_DEVICES = 2
+
+
+def use_cpu_devices(count: int) -> None:
+    """Split the host CPU into ``count`` JAX devices; call before JAX runs its first operation."""
+    if count < 1:
+        raise SystemExit(f"error: --devices must be a positive device count, got {count}")
+    import jax
+
+    try:
+        jax.config.update("jax_num_cpu_devices", count)
+    except RuntimeError as error:
+        raise SystemExit(f"error: cannot set {count} CPU devices: {error}") from error
 
 
 def parse_methods(text: str | None) -> list[str]:
@@ -63,6 +76,15 @@ def build_parser() -> argparse.ArgumentParser:
     )
     parser.add_argument("--seed", type=int, default=0, help="base seed (seed i = base + i)")
     parser.add_argument("--out", default="runs", help="results root (default: runs/)")
+    parser.add_argument(
+        "--devices",
+        type=int,
+        default=DEFAULT_DEVICES,
+        help=f"CPU devices to shard the seeds over (default {DEFAULT_DEVICES}, one per core of "
+        "the machine the committed results come from). The same seed gives the same numbers "
+        "only with the same device count, because XLA picks kernels by the per-device batch; "
+        "on a GPU or TPU this is ignored",
+    )
     parser.add_argument("--no-plot", action="store_true", help="skip the Figure 4 plot")
     parser.add_argument(
         "--compile-cache",
@@ -81,6 +103,7 @@ def main(argv: list[str] | None = None) -> int:
             f"error: unknown task {args.task!r}; known tasks: {', '.join(TASK_DEFAULTS)}"
         )
     methods = parse_methods(args.methods)
+    use_cpu_devices(args.devices)
     from autosafe_jax.runner import enable_compile_cache, run
 
     out = Path(args.out)

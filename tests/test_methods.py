@@ -20,6 +20,7 @@ from autosafe_jax.methods import (
     get_method,
     lagrangian_update,
     lyapunov_reward,
+    make_adalam,
     method_names,
     temperature_schedule,
 )
@@ -90,6 +91,8 @@ def test_adalam_schedules_start_middle_end(rule, expected):
     assert values[0] > values[1] > values[2]
     with pytest.raises(ValueError, match="unknown AdaLam schedule"):
         adalam_schedule(jnp.float32(0.0), "cosine")
+    with pytest.raises(ValueError, match="unknown AdaLam update rule 'cosine'"):
+        make_adalam("cosine")
 
 
 def test_adalam_blends_with_external_lam_and_observes_it():

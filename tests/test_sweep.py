@@ -1,0 +1,38 @@
+"""The sweep CLI's checks and its device setting (no training: that is test_train's job)."""
+
+import subprocess
+import sys
+
+import pytest
+
+from experiments.sweep import PAPER_METHODS, main, parse_methods
+
+
+def test_methods_default_to_the_papers_and_unknown_names_list_the_valid_ones():
+    assert parse_methods(None) == list(PAPER_METHODS)
+    assert parse_methods(" simplex, cbf ") == ["simplex", "cbf"]
+    with pytest.raises(SystemExit, match=r"unknown method\(s\) \['simplx'\].*simplex"):
+        parse_methods("sac,simplx")
+
+
+def test_unknown_task_and_bad_device_count_are_errors_naming_the_value():
+    with pytest.raises(SystemExit, match="unknown task 'cartpol'.*cartpole"):
+        main(["--task", "cartpol"])
+    with pytest.raises(SystemExit, match="positive device count, got 0"):
+        main(["--task", "cartpole", "--devices", "0"])
+
+
+def test_devices_option_splits_the_cpu_before_jax_starts():
+    # A fresh interpreter: this one's JAX backend is already running with one device. Importing
+    # the package must not start JAX (no array work at import), or the setting comes too late.
+    script = (
+        "import autosafe_jax, autosafe_jax.runner, autosafe_jax.train\n"
+        "from experiments.sweep import use_cpu_devices\n"
+        "use_cpu_devices(3)\n"
+        "import jax\n"
+        "print(len(jax.devices('cpu')))\n"
+    )
+    result = subprocess.run(
+        [sys.executable, "-c", script], capture_output=True, text=True, check=True, timeout=120
+    )
+    assert result.stdout.strip().splitlines()[-1] == "3"
