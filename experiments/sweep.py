@@ -15,7 +15,7 @@ import sys
 import time
 from pathlib import Path
 
-from autosafe_jax.config import TASK_DEFAULTS, paper_config
+from autosafe_jax.config import TASK_DEFAULTS, TrainConfig, paper_config
 from autosafe_jax.methods import method_names
 
 # The methods of the paper's Figure 4; the CBF filter (App. E.5), the AdaLam variants (E.3) and
@@ -74,6 +74,13 @@ def build_parser() -> argparse.ArgumentParser:
         default=None,
         help="steps per jitted chunk = evaluation period (default 10000, Table 1)",
     )
+    parser.add_argument(
+        "--warmup-steps",
+        type=int,
+        default=None,
+        help="env steps of uniform-random actions before the first update (default the "
+        "paper's 1000); lower it for short smoke sweeps, which otherwise never update",
+    )
     parser.add_argument("--seed", type=int, default=0, help="base seed (seed i = base + i)")
     parser.add_argument("--out", default="runs", help="results root (default: runs/)")
     parser.add_argument(
@@ -95,6 +102,34 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
+def sweep_config(args: argparse.Namespace, method: str) -> TrainConfig:
+    """The paper's configuration of ``args.task`` for ``method`` with the CLI's overrides."""
+    overrides: dict = {"seeds": args.seeds, "seed": args.seed}
+    if args.steps is not None:
+        overrides["total_steps"] = args.steps
+    if args.chunk_steps is not None:
+        overrides["chunk_steps"] = overrides["eval_every"] = args.chunk_steps
+    elif args.steps is not None and args.steps < 10_000:
+        overrides["chunk_steps"] = overrides["eval_every"] = args.steps
+    if args.warmup_steps is not None:
+        overrides["warmup_steps"] = args.warmup_steps
+    try:
+        return paper_config(args.task, method, **overrides)
+    except ValueError as error:
+        raise SystemExit(f"error: {error}") from error
+
+
+def warmup_warning(config: TrainConfig) -> str | None:
+    """A warning when the run is too short to make a single update (None otherwise)."""
+    if config.warmup_steps < config.total_steps:
+        return None
+    return (
+        f"warning: {config.total_steps} env steps per seed do not exceed the "
+        f"{config.warmup_steps} warm-up steps, so {config.method} makes no update; pass "
+        "--warmup-steps to train"
+    )
+
+
 def main(argv: list[str] | None = None) -> int:
     """Entry point: run (or resume, or skip) each method, then draw the task's figure."""
     args = build_parser().parse_args(argv)
@@ -110,16 +145,11 @@ def main(argv: list[str] | None = None) -> int:
     if args.compile_cache != "none":
         enable_compile_cache(args.compile_cache or out / ".jax_cache")
     started = time.perf_counter()
-    for method in methods:
-        overrides: dict = {"seeds": args.seeds, "seed": args.seed}
-        if args.steps is not None:
-            overrides["total_steps"] = args.steps
-        if args.chunk_steps is not None:
-            overrides["chunk_steps"] = overrides["eval_every"] = args.chunk_steps
-        elif args.steps is not None and args.steps < 10_000:
-            overrides["chunk_steps"] = overrides["eval_every"] = args.steps
-        config = paper_config(args.task, method, **overrides)
-        run(config, out / args.task / method)
+    configs = [sweep_config(args, method) for method in methods]  # all checked before any runs
+    for config in configs:
+        if (warning := warmup_warning(config)) is not None:
+            print(warning, file=sys.stderr)
+        run(config, out / args.task / config.method)
     print(
         f"sweep {args.task}: {', '.join(methods)} x {args.seeds} seeds done in "
         f"{time.perf_counter() - started:.0f} s",

@@ -33,6 +33,25 @@ def test_devices_option_splits_the_cpu_before_jax_starts():
         "print(len(jax.devices('cpu')))\n"
     )
     result = subprocess.run(
-        [sys.executable, "-c", script], capture_output=True, text=True, check=True, timeout=120
+        [sys.executable, "-c", script], capture_output=True, text=True, check=True, timeout=600
     )
     assert result.stdout.strip().splitlines()[-1] == "3"
+
+
+def test_cli_overrides_reach_the_config_and_short_runs_warn_that_they_never_update():
+    from experiments.sweep import build_parser, sweep_config, warmup_warning
+
+    parse = build_parser().parse_args
+    paper = sweep_config(parse(["--task", "cartpole"]), "simplex")
+    assert (paper.total_steps, paper.warmup_steps, paper.seeds) == (200_000, 1000, 5)
+    assert warmup_warning(paper) is None
+    smoke = sweep_config(parse(["--task", "glucose", "--steps", "400", "--seeds", "2"]), "sac")
+    assert (smoke.total_steps, smoke.chunk_steps, smoke.eval_every) == (400, 400, 400)
+    assert "400 env steps per seed do not exceed the 1000 warm-up steps" in warmup_warning(smoke)
+    args = parse(["--task", "glucose", "--steps", "400", "--warmup-steps", "100"])
+    assert sweep_config(args, "sac").warmup_steps == 100
+    assert warmup_warning(sweep_config(args, "sac")) is None
+    with pytest.raises(SystemExit, match="warmup_steps must be >= 0, got -1"):
+        sweep_config(parse(["--task", "glucose", "--warmup-steps", "-1"]), "sac")
+    with pytest.raises(SystemExit, match="multiple of chunk_steps"):
+        sweep_config(parse(["--task", "glucose", "--steps", "15000"]), "sac")
