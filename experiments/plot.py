@@ -4,7 +4,8 @@ cumulative training safety violations, one line per method that has results.
     python -m experiments.plot --task cartpole --out runs
 
 Each method keeps its colour and marker in every task's figure (AutoSafe is drawn thicker), and
-both legends give the final values. The return axis turns symmetric-logarithmic when returns are
+both legends give the final values. The violation axis is symmetric-logarithmic (linear
+below 1), so methods with none, a few and hundreds of violations are all legible. The return axis turns symmetric-logarithmic when returns are
 negative and span more than a factor of ``SYMLOG_SPAN`` (glucose: a first evaluation near -800
 next to final returns near -5), so one bad early evaluation does not squash the rest.
 """
@@ -122,11 +123,12 @@ def plot_task(task: str, out: str | Path, path: str | Path | None = None) -> Pat
     ax_vio.set(
         title=f"{task}: total safety violations (training)",
         xlabel="env steps",
-        ylabel="violation episodes per seed (cumulative)",
+        ylabel="violation episodes per seed (cumulative, symlog axis)",
     )
-    ax_vio.set_ylim(
-        bottom=-0.02 * max(1.0, ax_vio.get_ylim()[1]), top=max(1.0, ax_vio.get_ylim()[1])
-    )
+    # Linear below 1 and logarithmic above, so 0, 0.8 and 130 violations per seed all read off.
+    top = max(1.0, max(float(c["train_violations"].mean(0).max()) for c in curves.values()))
+    ax_vio.set_yscale("symlog", linthresh=1.0)
+    ax_vio.set_ylim(bottom=-0.1, top=2.0 * top)
     for ax in (ax_ret, ax_vio):
         ax.grid(alpha=0.3)
         ax.ticklabel_format(axis="x", style="sci", scilimits=(0, 0))
