@@ -4,10 +4,11 @@ cumulative training safety violations, one line per method that has results.
     python -m experiments.plot --task cartpole --out runs
 
 Each method keeps its colour and marker in every task's figure (AutoSafe is drawn thicker), and
-both legends give the final values. The violation axis is symmetric-logarithmic (linear
-below 1), so methods with none, a few and hundreds of violations are all legible. The return axis turns symmetric-logarithmic when returns are
-negative and span more than a factor of ``SYMLOG_SPAN`` (glucose: a first evaluation near -800
-next to final returns near -5), so one bad early evaluation does not squash the rest.
+both legends give the final values. The violation axis is symmetric-logarithmic (linear below 1),
+so methods with none, a few and hundreds of violations are all legible. The return axis turns
+symmetric-logarithmic when returns are negative and span more than a factor of ``SYMLOG_SPAN``
+(glucose: a first evaluation near -800 next to final returns near -5), so one bad early
+evaluation does not squash the rest.
 """
 
 from __future__ import annotations
