@@ -15,7 +15,7 @@ import sys
 import time
 from pathlib import Path
 
-from autosafe_jax.config import TASK_DEFAULTS, TrainConfig, paper_config
+from autosafe_jax.config import TASK_DEFAULTS, WARMUP_ACTIONS, TrainConfig, paper_config
 from autosafe_jax.methods import method_names
 
 # The methods of the paper's Figure 4; the CBF filter (App. E.5), the AdaLam variants (E.3) and
@@ -78,8 +78,16 @@ def build_parser() -> argparse.ArgumentParser:
         "--warmup-steps",
         type=int,
         default=None,
-        help="env steps of uniform-random actions before the first update (default the "
-        "paper's 1000); lower it for short smoke sweeps, which otherwise never update",
+        help="env steps before the first update (default the paper's 1000); lower it for "
+        "short smoke sweeps, which otherwise never update",
+    )
+    parser.add_argument(
+        "--warmup-actions",
+        choices=WARMUP_ACTIONS,
+        default=None,
+        help="what a_theta is during the warm-up, still composed by the method: 'uniform' in "
+        "the action box, or 'policy', the fresh actor's samples (default the task's: policy on "
+        "quadrotor, uniform elsewhere)",
     )
     parser.add_argument("--seed", type=int, default=0, help="base seed (seed i = base + i)")
     parser.add_argument("--out", default="runs", help="results root (default: runs/)")
@@ -113,6 +121,8 @@ def sweep_config(args: argparse.Namespace, method: str) -> TrainConfig:
         overrides["chunk_steps"] = overrides["eval_every"] = args.steps
     if args.warmup_steps is not None:
         overrides["warmup_steps"] = args.warmup_steps
+    if args.warmup_actions is not None:
+        overrides["warmup_actions"] = args.warmup_actions
     try:
         return paper_config(args.task, method, **overrides)
     except ValueError as error:

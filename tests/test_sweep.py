@@ -55,3 +55,18 @@ def test_cli_overrides_reach_the_config_and_short_runs_warn_that_they_never_upda
         sweep_config(parse(["--task", "glucose", "--warmup-steps", "-1"]), "sac")
     with pytest.raises(SystemExit, match="multiple of chunk_steps"):
         sweep_config(parse(["--task", "glucose", "--steps", "15000"]), "sac")
+
+
+def test_warmup_actions_default_to_the_tasks_and_the_option_overrides_them(capsys):
+    from experiments.sweep import build_parser, sweep_config
+
+    parse = build_parser().parse_args
+    assert sweep_config(parse(["--task", "cartpole"]), "residual").warmup_actions == "uniform"
+    assert sweep_config(parse(["--task", "quadrotor"]), "sac").warmup_actions == "policy"
+    args = parse(["--task", "cartpole", "--warmup-actions", "policy"])
+    assert sweep_config(args, "residual").warmup_actions == "policy"
+    args = parse(["--task", "quadrotor", "--warmup-actions", "uniform"])
+    assert sweep_config(args, "sac").warmup_actions == "uniform"
+    with pytest.raises(SystemExit):
+        parse(["--task", "cartpole", "--warmup-actions", "zero"])
+    assert "invalid choice: 'zero'" in capsys.readouterr().err
