@@ -1,7 +1,7 @@
 """A pure functional ring replay buffer (one per seed; vmap adds the seed axis).
 
-Shape follows flashbax: ``init(example, capacity) -> BufferState``, ``add``, ``sample`` (explicit
-key), ``can_sample``. No Python-side counters: position and size live in the state.
+Shape follows flashbax: ``init(example, capacity) -> BufferState``, ``add_block``, ``sample``
+(explicit key), ``can_sample``. No Python-side counters: position and size live in the state.
 """
 
 from __future__ import annotations
@@ -39,21 +39,6 @@ def init(example: Any, capacity: int) -> BufferState:
     return BufferState(data=data, position=jnp.int32(0), size=jnp.int32(0))
 
 
-def add(state: BufferState, item: Any) -> BufferState:
-    """Write one item (same structure as the example) at ``position``, overwriting the oldest."""
-    capacity = state.capacity
-    data = jax.tree.map(
-        lambda buf, x: jax.lax.dynamic_update_index_in_dim(buf, x, state.position, 0),
-        state.data,
-        item,
-    )
-    return BufferState(
-        data=data,
-        position=(state.position + 1) % capacity,
-        size=jnp.minimum(state.size + 1, capacity),
-    )
-
-
 def add_block(state: BufferState, items: Any) -> BufferState:
     """Write a block of items (every leaf with a leading axis L) at ``position`` in one slice.
 
@@ -77,7 +62,7 @@ def add_block(state: BufferState, items: Any) -> BufferState:
 def sample(state: BufferState, key: jax.Array, batch_size: int) -> Any:
     """Uniformly sample ``batch_size`` stored items (with replacement). Needs ``size >= 1``.
 
-    Call it on the state returned by ``add`` (write, then read): XLA then updates the ring in
+    Call it on the state returned by ``add_block`` (write, then read): XLA then updates the ring in
     place; reading first makes it copy the whole buffer every step of a scan (measured: 1.1 ms
     per step at 200k x 10 floats).
     """
