@@ -118,8 +118,11 @@ def load_policy(run_dir: str | Path, seed_index: int = 0) -> LoadedPolicy:
     # The checkpoint stores every (padded) seed; the metadata says how many.
     meta = manager.restore(step, args=ocp.args.Composite(meta=ocp.args.JsonRestore()))["meta"]
     padded = int(meta["padded_seeds"])
+    # Read onto this process's first device: the checkpoint's own sharding names the devices
+    # of the process that saved it (a sweep's 2 host devices; a notebook has 1).
+    here = jax.sharding.SingleDeviceSharding(jax.local_devices()[0])
     batched = lambda tree: jax.tree.map(  # noqa: E731
-        lambda s: jax.ShapeDtypeStruct((padded, *s.shape), s.dtype), tree
+        lambda s: jax.ShapeDtypeStruct((padded, *s.shape), s.dtype, sharding=here), tree
     )
     items = {"policy": ocp.args.StandardRestore(batched(one))}
     state_shapes = jax.eval_shape(method.init_state)

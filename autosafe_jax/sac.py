@@ -89,8 +89,29 @@ def normalise_action(action: jax.Array, c: SafetyConstants) -> jax.Array:
     return 2.0 * (action - c.low) / (c.high - c.low) - 1.0
 
 
+def cost_critic_target(
+    cost: jax.Array, discount: jax.Array, qc_next: jax.Array, gamma: float
+) -> jax.Array:
+    """(B,) bootstrap target of the cost critic: ``c + gamma Q_c(s', a')`` while the episode
+    runs; a violation (``discount`` 0) is absorbing, a state that keeps costing ``c`` forever,
+    so its target is ``c / (1 - gamma)``. Without that a violation would cost one step only,
+    and crashing at once would look cheaper than returning to the envelope.
+    cost, discount, qc_next: (B,) (qc_next: the mean of the target twins, no entropy term)."""
+    absorbing = cost / (1.0 - gamma)
+    return cost + gamma * (discount * qc_next + (1.0 - discount) * absorbing)
+
+
 def make_agent(config: TrainConfig, method: Method, constants: SafetyConstants) -> Agent:
-    """Build the SAC agent for ``method`` with the sizes and rates of ``config``."""
+    """Build the SAC agent for ``method`` with the sizes and rates of ``config``.
+
+    A cost critic (``method.cost_critic``) takes the mean of its twins, in its target and in
+    the actor's loss: the max of the twins is an overestimate that feeds itself through the
+    bootstrap (it made SAC-Lagrangian's critics diverge on one cart-pole seed).
+    """
+    if method.cost_critic and config.gamma >= 1.0:
+        raise ValueError(
+            f"{method.name} needs gamma < 1 for its absorbing violation cost, got {config.gamma}"
+        )
     actor = Actor(hidden=config.hidden, action_size=int(constants.low.shape[0]))
     critic = TwinCritic(hidden=config.hidden)
     actor_opt = optax.adam(config.actor_lr)
@@ -177,12 +198,11 @@ def make_agent(config: TrainConfig, method: Method, constants: SafetyConstants) 
         cost_critic_loss = jnp.float32(0.0)
         cost_weight = jax.lax.stop_gradient(method.cost_weight(ms))
         if method.cost_critic:
-            # Cost critic: no entropy term; pessimistic (max) over its twins.
-            qc_next = jnp.max(
+            qc_next = jnp.mean(
                 q_values(state.target_cost_critic_params, batch.next_obs, next_action), 0
             )
             cost_target = jax.lax.stop_gradient(
-                batch.cost + config.gamma * batch.discount * qc_next
+                cost_critic_target(batch.cost, batch.discount, qc_next, config.gamma)
             )
 
             def cost_loss_fn(params: Any) -> jax.Array:
@@ -207,7 +227,7 @@ def make_agent(config: TrainConfig, method: Method, constants: SafetyConstants) 
         def cost_value(action: jax.Array) -> jax.Array:
             if not method.cost_critic:
                 return jnp.zeros(action.shape[:-1], action.dtype)
-            return jnp.max(q_values(cost_fields["cost_critic_params"], batch.obs, action), 0)
+            return jnp.mean(q_values(cost_fields["cost_critic_params"], batch.obs, action), 0)
 
         def actor_loss_fn(params: Any) -> tuple[jax.Array, tuple]:
             action, log_prob, extras = draw(

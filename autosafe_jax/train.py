@@ -269,10 +269,12 @@ def make_train(config: TrainConfig) -> Trainer:
                 actor_params, obs, state.safety_state, key, True, method_state, progress
             )
             nxt = jax.vmap(env.step)(state, action)
-            ret = ret + alive * nxt.reward
-            lam_sum = lam_sum + alive * extras["lam"]
-            violated = jnp.maximum(violated, alive * nxt.violation)
-            alive = alive * (1.0 - nxt.done)
+            # Select, not multiply: nothing of a finished episode may reach the sums (0 * NaN).
+            running = alive > 0.5
+            ret = ret + jnp.where(running, nxt.reward, 0.0)
+            lam_sum = lam_sum + jnp.where(running, extras["lam"], 0.0)
+            violated = jnp.maximum(violated, jnp.where(running, nxt.violation, 0.0))
+            alive = jnp.where(running, 1.0 - nxt.done, 0.0)
             return (nxt, alive, ret, violated, lam_sum), None
 
         n = config.eval_episodes

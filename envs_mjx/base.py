@@ -157,7 +157,12 @@ class AutoResetWrapper(Env):
     def step(self, state: EnvState, action: jax.Array, params: Any = None) -> EnvState:
         """Step, and where the episode ended, start a fresh one from the wrapper's key."""
         wrapper_info = {k: state.info[k] for k in _WRAPPER_KEYS}
-        inner = state.replace(info={k: v for k, v in state.info.items() if k not in _WRAPPER_KEYS})
+        # ``done`` of a just-restarted state describes the transition that ended the last
+        # episode; the fresh episode is running (a done inner state would be held as terminal).
+        inner = state.replace(
+            info={k: v for k, v in state.info.items() if k not in _WRAPPER_KEYS},
+            done=jnp.zeros_like(state.done),
+        )
         after = self.env.step(inner, action, params)
         rng, reset_rng = jax.random.split(wrapper_info["reset_rng"])
         fresh = self.env.reset(reset_rng, params)

@@ -60,14 +60,21 @@ def first_state(pipeline_state: jax.Array, obs: jax.Array, e: jax.Array) -> EnvS
 
 def transition(
     state: EnvState,
-    pipeline_state: jax.Array,
+    pipeline_state: Any,
     obs: jax.Array,
     e: jax.Array,
     reward: jax.Array,
     violated: jax.Array,
     episode_length: int,
+    info: dict[str, Any] | None = None,
 ) -> EnvState:
-    """The state after one step: flags (a violation is never also a truncation) and metrics."""
+    """The state after one step: flags (a violation is never also a truncation) and metrics.
+
+    A finished episode is absorbing: when ``state.done`` is already set, ``state`` comes back
+    unchanged with zero reward, so stepping a crashed vehicle (as an evaluation without
+    auto-reset does) never integrates a tumbling, eventually non-finite state. ``info``
+    (default ``state.info``) is the step's new info, held likewise.
+    """
     steps = state.steps + 1
     truncation = jnp.where(violated > 0.5, 0.0, (steps >= episode_length).astype(jnp.float32))
     reward = jnp.asarray(reward, jnp.float32)
@@ -75,7 +82,7 @@ def transition(
         "episode_return": state.metrics["episode_return"] + reward,
         "episode_length": steps.astype(jnp.float32),
     }
-    return state.replace(
+    after = state.replace(
         pipeline_state=pipeline_state,
         obs=obs,
         safety_state=e,
@@ -85,7 +92,17 @@ def transition(
         truncation=truncation,
         steps=steps,
         metrics=metrics,
+        info=state.info if info is None else info,
     )
+    return hold_terminal(state, after)
+
+
+def hold_terminal(state: EnvState, after: EnvState) -> EnvState:
+    """``after`` where the episode of ``state`` was still running, else ``state`` itself with
+    zero reward (a terminal state is absorbing). Both unbatched ``EnvState`` of one task."""
+    ended = state.done > 0.5
+    held = state.replace(reward=jnp.zeros_like(state.reward))
+    return jax.tree.map(lambda old, new: jnp.where(ended, old, new), held, after)
 
 
 def safe_rollout(

@@ -301,8 +301,8 @@ class Quadruped(SafeEnv):
         broken = ~jnp.all(jnp.isfinite(data.qpos)) | ~jnp.all(jnp.isfinite(data.qvel))
         violated = jnp.maximum(violation(self._rows, self._rhs, e), broken.astype(jnp.float32))
         obs = observe(body, e, phase, params)
-        nxt = transition(state, data, obs, e, reward, violated, params.episode_length)
-        return nxt.replace(info={**state.info, "phase": phase, "comp": comp})
+        info = {**state.info, "phase": phase, "comp": comp}
+        return transition(state, data, obs, e, reward, violated, params.episode_length, info)
 
 
 __all__ = [

@@ -317,3 +317,25 @@ def test_envelope_keeps_the_nonlinear_closed_loop_safe(env):
     # The nonlinear loop leaves the ellipsoid a little (max risk ~1.3) but converges to hover.
     assert risk.max() < 1.6
     assert risk[:, -1].max() < 1e-2
+
+
+def test_tumbling_quadrotor_stays_finite_after_its_crash():
+    """One motor at full thrust tumbles the vehicle within a few steps; stepping it on (as an
+    evaluation without auto-reset does) must hold the crashed state: finite, zero reward."""
+    env = Quadrotor()
+    spin = jnp.asarray([env.params.f_max, 0.0, 0.0, 0.0], jnp.float32)
+
+    def body(state, _):
+        state = env.step(state, spin)
+        return state, (state.obs, state.reward, state.done, state.pipeline_state)
+
+    _, (obs, reward, done, s) = jax.jit(
+        lambda k: jax.lax.scan(body, env.reset(k), None, length=1000)
+    )(jax.random.key(0))
+    obs, reward, done, s = map(np.asarray, (obs, reward, done, s))
+    crash = int(np.argmax(done > 0.5))
+    assert done[crash] == 1.0 and crash < 50, "the full-thrust flip should crash early"
+    assert np.all(np.isfinite(obs)) and np.all(np.isfinite(reward)) and np.all(np.isfinite(s))
+    assert np.all(done[crash:] == 1.0)
+    np.testing.assert_array_equal(reward[crash + 1 :], 0.0)
+    np.testing.assert_array_equal(s[crash + 1 :], np.broadcast_to(s[crash], s[crash + 1 :].shape))

@@ -25,6 +25,7 @@ from autosafe_jax.methods import (
     temperature_schedule,
 )
 from autosafe_jax.policy import SafetyConstants
+from autosafe_jax.sac import Transition, cost_critic_target, normalise_action
 from autosafe_jax.train import make_train
 
 
@@ -157,6 +158,64 @@ def test_lagrangian_multiplier_rises_above_budget_and_falls_below():
     assert float(method.cost_weight(up)) > float(method.cost_weight(state))
     assert float(method.cost_weight(down)) < float(method.cost_weight(state))
     assert method.cost_critic and not get_method("sac").cost_critic
+
+
+def test_cost_target_of_a_violation_is_absorbing_and_a_safe_step_bootstraps():
+    gamma = 0.99
+    cost = jnp.array([1.0, 0.0, 1.0])  # a violation, a safe step, an exit that goes on
+    discount = jnp.array([0.0, 1.0, 1.0])
+    qc_next = jnp.array([3.0, 2.0, 5.0])  # ignored after the violation
+    target = np.asarray(cost_critic_target(cost, discount, qc_next, gamma))
+    np.testing.assert_allclose(target, [1.0 / (1.0 - gamma), gamma * 2.0, 1.0 + gamma * 5.0])
+
+
+def test_lagrangian_cost_critic_learns_from_the_mean_of_its_target_twins():
+    """The update's cost-critic loss equals the one computed by hand: from the mean (not the
+    max) of the target twins on safe transitions, and ``1 / (1 - gamma)`` on violations."""
+    config = smoke_config("cartpole", "lagrangian", batch_size=8)
+    trainer = make_train(config)
+    agent, c = trainer.init(jax.random.PRNGKey(1)).agent, trainer.constants
+    b, key, progress = 8, jax.random.PRNGKey(2), 0.5
+    obs = jax.random.normal(key, (b, int(trainer.env.observation_size)))
+    e = jnp.zeros((b, trainer.env.safety_size))
+    safe = Transition(
+        obs=obs,
+        safety_state=e,
+        action=jnp.zeros((b, 1)),
+        reward=jnp.zeros(b),
+        discount=jnp.ones(b),
+        next_obs=obs[::-1],
+        next_safety_state=e,
+        cost=jnp.zeros(b),
+    )
+    # Distinct twins, so that their max and their mean differ.
+    agent = agent.replace(
+        target_cost_critic_params=jax.tree.map(
+            lambda x: x.at[1].multiply(3.0), agent.target_cost_critic_params
+        )
+    )
+    critic = trainer.agent.critic
+    q = critic.apply(agent.cost_critic_params, obs, normalise_action(safe.action, c))  # (2, B)
+
+    def loss(target):
+        return float(0.5 * jnp.sum(jnp.mean((q - target) ** 2, axis=1)))
+
+    k_next, _ = jax.random.split(key)
+    next_action, _, _ = trainer.agent.draw(
+        agent.actor_params, safe.next_obs, e, k_next, False, agent.method_state, progress
+    )
+    q_next = critic.apply(
+        agent.target_cost_critic_params, safe.next_obs, normalise_action(next_action, c)
+    )
+    _, info = trainer.agent.update(agent, safe, key, progress)
+    got = float(info.cost_critic_loss)
+    np.testing.assert_allclose(got, loss(config.gamma * jnp.mean(q_next, 0)), rtol=1e-5)
+    assert abs(got - loss(config.gamma * jnp.max(q_next, 0))) > 1e-3 * got
+    violating = safe._replace(discount=jnp.zeros(b), cost=jnp.ones(b))
+    _, info = trainer.agent.update(agent, violating, key, progress)
+    np.testing.assert_allclose(
+        float(info.cost_critic_loss), loss(1.0 / (1.0 - config.gamma)), rtol=1e-5
+    )
 
 
 def test_lyapunov_shaping_rewards_a_decrease_of_v():
