@@ -47,6 +47,10 @@ class TrainConfig:
     # Writing the ring once per block instead of once per step keeps XLA from copying the whole
     # buffer inside the scan (see buffer.add_block).
     insert_block: int = 50
+    # The host loop runs a chunk as segments of at most this many env steps (see
+    # segment_steps) and reports progress between them; the per-step metric sums are added
+    # segment by segment, so it is recorded with the run.
+    segment_target_steps: int = 500
     t_min: float = 1.0  # ERA temperature range (App. D.1.2)
     t_max: float = 25.0
     min_keep: float = 1e-3  # floor on 1 - lam in the blended log-density
@@ -89,6 +93,18 @@ class TrainConfig:
     def num_chunks(self) -> int:
         """Number of jitted chunks in the run."""
         return self.total_steps // self.chunk_steps
+
+    @property
+    def segment_steps(self) -> int:
+        """Env steps per progress segment: the host loop runs a chunk as segments of this many
+        steps (one compiled program, called repeatedly) so it can report progress inside the
+        chunk. The largest multiple of ``insert_block`` that divides ``chunk_steps`` and is at
+        most ``segment_target_steps`` (``insert_block`` itself when none is)."""
+        best = self.insert_block
+        for steps in range(self.insert_block, self.segment_target_steps + 1, self.insert_block):
+            if self.chunk_steps % steps == 0:
+                best = steps
+        return best
 
     def to_dict(self) -> dict[str, Any]:
         """JSON-able dict (tuples become lists)."""

@@ -21,7 +21,7 @@ import sys
 import time
 from collections.abc import Callable
 from pathlib import Path
-from typing import Any
+from typing import Any, NamedTuple
 
 import jax
 import jax.numpy as jnp
@@ -106,6 +106,10 @@ class SeedParallel:
 
         self.init = jax.jit(sharded(trainer.init))
         self.chunk = jax.jit(sharded(trainer.train_chunk), donate_argnums=0)
+        # The host loop's pieces of a chunk: running sums, a segment of steps, the chunk's end.
+        self.zero_sums = jax.jit(sharded(lambda step: trainer.zero_sums()))
+        self.segment = jax.jit(sharded(trainer.train_segment), donate_argnums=(0, 1))
+        self.finish = jax.jit(sharded(trainer.finish_chunk), donate_argnums=(0, 1))
 
     def initial_state(self) -> TrainState:
         """Fresh state for every (padded) seed, laid out across the devices."""
@@ -139,6 +143,45 @@ class SeedParallel:
         compiled = self.chunk.lower(state).compile()
         return compiled, time.perf_counter() - start
 
+    def compile_segmented(self, state: TrainState) -> tuple[SegmentedChunk, float]:
+        """Ahead-of-time compile of a chunk's pieces (``SegmentedChunk``); returns it and the
+        seconds it took."""
+        start = time.perf_counter()
+        sums = jax.eval_shape(self.zero_sums, state.step)
+        sums = jax.tree.map(
+            lambda s: jax.ShapeDtypeStruct(s.shape, s.dtype, sharding=self.sharding), sums
+        )
+        program = SegmentedChunk(
+            zero_sums=self.zero_sums.lower(state.step).compile(),
+            segment=self.segment.lower(state, sums).compile(),
+            finish=self.finish.lower(state, sums).compile(),
+            segments=self.trainer.config.chunk_steps // self.trainer.config.segment_steps,
+        )
+        return program, time.perf_counter() - start
+
+
+class SegmentedChunk(NamedTuple):
+    """A chunk as the host loop runs it: ``segments`` calls of ``segment`` (each
+    ``config.segment_steps`` steps), then ``finish`` (evaluation and metrics). Same training
+    state as the one-program chunk; the metrics' sums are added segment by segment."""
+
+    zero_sums: Callable
+    segment: Callable
+    finish: Callable
+    segments: int
+
+    def __call__(
+        self, state: TrainState, on_segment: Callable[[TrainState], None] | None = None
+    ) -> tuple[TrainState, dict]:
+        """Run one chunk from ``state``; ``on_segment(state)`` after every segment but the
+        last (for progress reports; the state is donated to the next call, read it there)."""
+        sums = self.zero_sums(state.step)
+        for index in range(self.segments):
+            state, sums = self.segment(state, sums)
+            if on_segment is not None and index + 1 < self.segments:
+                on_segment(state)
+        return self.finish(state, sums)
+
 
 def metrics_rows(config: TrainConfig, chunk: int, metrics: dict[str, np.ndarray]) -> list[dict]:
     """One JSON-able row per real seed for the chunk's host metrics (arrays of shape (seeds,))."""
@@ -171,8 +214,21 @@ def _format_eta(seconds: float) -> str:
     return f"{h}h{m:02d}m" if h else f"{m}m{s:02d}s"
 
 
-def progress_line(config: TrainConfig, rows: list[dict], rate: float, eta: float) -> str:
-    """One human line: steps, seed-steps/s, ETA, eval return (mean ± s.e.) and violations."""
+def eta_text(config: TrainConfig, step: int, rate: float, later_seed_steps: int = 0) -> str:
+    """``ETA <run>`` (and ``, sweep <all>`` when later runs of a sweep wait), at ``rate``
+    seed-steps/s from env step ``step`` of this run."""
+    left = config.seeds * (config.total_steps - step)
+    text = f"ETA {_format_eta(left / max(rate, 1e-9))}"
+    if later_seed_steps:
+        text += f", sweep {_format_eta((left + later_seed_steps) / max(rate, 1e-9))}"
+    return text
+
+
+def progress_line(
+    config: TrainConfig, rows: list[dict], rate: float, later_seed_steps: int = 0
+) -> str:
+    """The line after a chunk: steps, seed-steps/s, ETA (run and sweep), eval return
+    (mean ± s.e. over seeds), training violations and the mean blend weight."""
     returns = np.array([r["eval_return"] for r in rows])
     se = returns.std(ddof=1) / np.sqrt(len(returns)) if len(returns) > 1 else 0.0
     violations = sum(r["train_violations"] for r in rows)
@@ -180,10 +236,53 @@ def progress_line(config: TrainConfig, rows: list[dict], rate: float, eta: float
     return (
         f"[{config.task}/{config.method}] step {step}/{config.total_steps} "
         f"({100 * step / config.total_steps:.0f}%) | {rate:.0f} seed-steps/s "
-        f"({config.seeds} seeds) | ETA {_format_eta(eta)} | eval return "
-        f"{returns.mean():.2f} ± {se:.2f} | train violations {violations} | "
+        f"({config.seeds} seeds) | {eta_text(config, step, rate, later_seed_steps)} | eval "
+        f"return {returns.mean():.2f} ± {se:.2f} | train violations {violations} | "
         f"lam {np.mean([r['lam_mean'] for r in rows]):.3f}"
     )
+
+
+class InChunkProgress:
+    """Progress lines between evaluations: after the first segment a process runs, then at
+    most every ``every_s`` seconds: steps, seed-steps/s since this process started training,
+    ETA (run and sweep) and the training violations so far."""
+
+    def __init__(
+        self,
+        config: TrainConfig,
+        log: Callable[[str], None],
+        later_seed_steps: int = 0,
+        every_s: float = 30.0,
+    ) -> None:
+        self.config, self.log, self.later, self.every_s = config, log, later_seed_steps, every_s
+        self.started: float | None = None
+        self.first_step = 0
+        self.last_report: float | None = None
+
+    def start(self, step: int) -> None:
+        """Training (not compiling) starts now, at env step ``step``."""
+        self.started, self.first_step = time.perf_counter(), step
+
+    def rate(self, step: int) -> float:
+        """Seed-steps per second since ``start``."""
+        elapsed = max(time.perf_counter() - (self.started or time.perf_counter()), 1e-9)
+        return self.config.seeds * (step - self.first_step) / elapsed
+
+    def __call__(self, state: TrainState) -> None:
+        now = time.perf_counter()
+        if self.last_report is not None and now - self.last_report < self.every_s:
+            return
+        self.last_report = now
+        seeds = self.config.seeds
+        step = int(np.asarray(jax.device_get(state.step))[0])
+        violations = int(np.asarray(jax.device_get(state.violations))[:seeds].sum())
+        c = self.config
+        self.log(
+            f"[{c.task}/{c.method}] step {step}/{c.total_steps} "
+            f"({100 * step / c.total_steps:.0f}%) | {self.rate(step):.0f} seed-steps/s | "
+            f"{eta_text(c, step, self.rate(step), self.later)} | train violations so far "
+            f"{violations}"
+        )
 
 
 def _manager(run_dir: Path) -> ocp.CheckpointManager:
@@ -268,10 +367,12 @@ def run(
     *,
     log: Callable[[str], None] | None = None,
     max_chunks: int | None = None,
+    later_seed_steps: int = 0,
 ) -> list[dict]:
     """Train ``config`` in ``run_dir`` (resuming if a checkpoint is there); return metric rows.
 
     ``max_chunks`` stops after that many chunks in this call (to simulate an interruption).
+    ``later_seed_steps``: seed-steps of a sweep's runs after this one, for the sweep's ETA.
     """
     run_dir = Path(run_dir)
     log = log or (lambda line: print(line, file=sys.stderr, flush=True))
@@ -302,11 +403,13 @@ def run(
             )
         log(f"[{config.task}/{config.method}] resuming after chunk {latest} from {run_dir}{layout}")
 
-    compiled, compile_s = parallel.compile(state)
+    compiled, compile_s = parallel.compile_segmented(state)
     log(
         f"[{config.task}/{config.method}] compiled one chunk of {config.chunk_steps} steps x "
         f"{config.seeds} seeds on {parallel.num_devices} device(s) in {compile_s:.1f} s"
     )
+    progress = InChunkProgress(config, log, later_seed_steps)
+    progress.start(first_chunk * config.chunk_steps)
     timing = {"compile_s": compile_s, "chunk_s": []}
     last = (
         config.num_chunks
@@ -316,7 +419,7 @@ def run(
     for chunk in range(first_chunk, last):
         start = time.perf_counter()
         method_item = {}
-        state, metrics = compiled(state)
+        state, metrics = compiled(state, progress)
         metrics = jax.device_get(metrics)
         elapsed = time.perf_counter() - start
         check_finite(config, metrics, run_dir)
@@ -344,8 +447,7 @@ def run(
         write_atomic(run_dir / "metrics.jsonl", "".join(json.dumps(r) + "\n" for r in history))
         timing["chunk_s"].append(elapsed)
         rate = config.seeds * config.chunk_steps / elapsed
-        eta = (config.num_chunks - chunk - 1) * elapsed
-        log(progress_line(config, rows, rate, eta))
+        log(progress_line(config, rows, rate, later_seed_steps))
     if last == config.num_chunks:
         summary = {
             "compile_s": compile_s,

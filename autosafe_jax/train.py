@@ -26,6 +26,25 @@ from envs_mjx.base import AutoResetWrapper, EnvState, SafeEnv
 # Codes for the first non-finite quantity a seed met (``TrainState.nan_what``).
 NAN_QUANTITIES = ("none", "critic_loss", "actor_loss", "alpha", "cost_critic_loss", "parameters")
 
+# Per-step quantities a chunk sums over its steps (its metrics are means or totals of these).
+STEP_SUMS = (
+    "critic_loss",
+    "actor_loss",
+    "entropy",
+    "learning",
+    "lam",
+    "T",
+    "lam_above_half",
+    "intervened",
+    "risk",
+    "infeasible",
+    "correction",
+    "cost",
+    "cost_critic_loss",
+    "ended",
+    "ended_return",
+)
+
 
 @struct.dataclass
 class TrainState:
@@ -60,6 +79,9 @@ class Trainer(NamedTuple):
     init: Callable[[jax.Array], TrainState]
     train_chunk: Callable[[TrainState], tuple[TrainState, dict[str, jax.Array]]]
     evaluate: Callable[..., dict[str, jax.Array]]
+    zero_sums: Callable[[], dict[str, jax.Array]]
+    train_segment: Callable[..., tuple[TrainState, dict[str, jax.Array]]]
+    finish_chunk: Callable[..., tuple[TrainState, dict[str, jax.Array]]]
 
 
 def make_env(config: TrainConfig) -> SafeEnv:
@@ -289,66 +311,97 @@ def make_train(config: TrainConfig) -> Trainer:
             "eval_lam": jnp.mean(lam_sum) / config.episode_length,
         }
 
-    def train_chunk(ts: TrainState) -> tuple[TrainState, dict[str, jax.Array]]:
-        """``config.chunk_steps`` env steps with updates, then one evaluation."""
+    def zero_sums() -> dict[str, jax.Array]:
+        """Running per-step sums of a chunk before its first step (see ``train_segment``)."""
+        return {name: jnp.float32(0.0) for name in STEP_SUMS}
+
+    def train_segment(
+        ts: TrainState, sums: dict[str, jax.Array]
+    ) -> tuple[TrainState, dict[str, jax.Array]]:
+        """``config.segment_steps`` env steps with updates; ``sums`` gains their per-step
+        sums (every entry of ``STEP_SUMS``, () each)."""
         ts, per_block = jax.lax.scan(
-            one_block, ts, None, length=config.chunk_steps // config.insert_block
+            one_block, ts, None, length=config.segment_steps // config.insert_block
         )
         per_step = jax.tree.map(lambda x: x.reshape(-1, *x.shape[2:]), per_block)
+        per_step["lam_above_half"] = (per_step["lam"] > 0.5).astype(jnp.float32)
+        return ts, {name: sums[name] + jnp.sum(per_step[name]) for name in STEP_SUMS}
+
+    def finish_chunk(
+        ts: TrainState, sums: dict[str, jax.Array]
+    ) -> tuple[TrainState, dict[str, jax.Array]]:
+        """End a chunk whose steps added up to ``sums``: one evaluation, the parameter check,
+        and the chunk's metrics (scalars)."""
         eval_key = jax.random.fold_in(ts.key, ts.step)
         eval_metrics = evaluate(
             ts.agent.actor_params, eval_key, ts.agent.method_state, progress_of(ts.step)
         )
-        params_ok = jnp.all(
-            jnp.stack(
-                [
-                    jnp.all(jnp.isfinite(leaf))
-                    for leaf in jax.tree.leaves(
-                        (
-                            ts.agent.actor_params,
-                            ts.agent.critic_params,
-                            ts.agent.cost_critic_params,
-                            ts.agent.method_state,
-                        )
-                    )
-                ]
-            )
-        )
-        params_bad = jnp.logical_and(~params_ok, ts.nan_step < 0)
-        ts = ts.replace(
-            nan_step=jnp.where(params_bad, ts.step, ts.nan_step),
-            nan_what=jnp.where(params_bad, len(NAN_QUANTITIES) - 1, ts.nan_what),
-        )
-        learned = jnp.maximum(jnp.sum(per_step["learning"]), 1.0)
-        finished = jnp.sum(per_step["ended"])
-        metrics = {
+        ts = flag_bad_parameters(ts)
+        return ts, chunk_metrics(ts, sums, eval_metrics)
+
+    def chunk_metrics(
+        ts: TrainState, sums: dict[str, jax.Array], eval_metrics: dict[str, jax.Array]
+    ) -> dict[str, jax.Array]:
+        """The metric row of a chunk from its per-step sums, its end state and evaluation."""
+        learned = jnp.maximum(sums["learning"], 1.0)
+        finished = sums["ended"]
+
+        def mean(name: str) -> jax.Array:
+            return sums[name] / config.chunk_steps
+
+        return {
             "step": ts.step,
             "episodes": ts.episodes,
             "train_violations": ts.violations,
-            "train_return": jnp.sum(per_step["ended_return"]) / jnp.maximum(finished, 1.0),
+            "train_return": sums["ended_return"] / jnp.maximum(finished, 1.0),
             "train_episodes_in_chunk": finished,
-            "critic_loss": jnp.sum(per_step["critic_loss"]) / learned,
-            "actor_loss": jnp.sum(per_step["actor_loss"]) / learned,
-            "entropy": jnp.sum(per_step["entropy"]) / learned,
+            "critic_loss": sums["critic_loss"] / learned,
+            "actor_loss": sums["actor_loss"] / learned,
+            "entropy": sums["entropy"] / learned,
             "alpha": jnp.exp(ts.agent.log_alpha),
-            "lam_mean": jnp.mean(per_step["lam"]),
-            "T_mean": jnp.mean(per_step["T"]),
-            "lam_above_half": jnp.mean((per_step["lam"] > 0.5).astype(jnp.float32)),
-            "intervention_rate": jnp.mean(per_step["intervened"]),
-            "risk_mean": jnp.mean(per_step["risk"]),
+            "lam_mean": mean("lam"),
+            "T_mean": mean("T"),
+            "lam_above_half": mean("lam_above_half"),
+            "intervention_rate": mean("intervened"),
+            "risk_mean": mean("risk"),
             # Method-specific (zeros where not applicable): CBF infeasible QPs and correction
             # size ||a - a_theta|| (any method), the Lagrangian dual variable and cost critic,
             # the per-step cost rate (envelope exits, recorded for every method).
-            "infeasible_steps": jnp.sum(per_step["infeasible"]),
-            "correction_mean": jnp.mean(per_step["correction"]),
+            "infeasible_steps": sums["infeasible"],
+            "correction_mean": mean("correction"),
             "dual": method.cost_weight(ts.agent.method_state),
-            "cost_rate": jnp.mean(per_step["cost"]),
-            "cost_critic_loss": jnp.sum(per_step["cost_critic_loss"]) / learned,
+            "cost_rate": mean("cost"),
+            "cost_critic_loss": sums["cost_critic_loss"] / learned,
             "nan_step": ts.nan_step,
             "nan_what": ts.nan_what,
             **eval_metrics,
         }
-        return ts, metrics
+
+    def flag_bad_parameters(ts: TrainState) -> TrainState:
+        """Record the first step at which a learned parameter is non-finite."""
+        learned = (
+            ts.agent.actor_params,
+            ts.agent.critic_params,
+            ts.agent.cost_critic_params,
+            ts.agent.method_state,
+        )
+        params_ok = jnp.all(jnp.stack([jnp.all(jnp.isfinite(x)) for x in jax.tree.leaves(learned)]))
+        params_bad = jnp.logical_and(~params_ok, ts.nan_step < 0)
+        return ts.replace(
+            nan_step=jnp.where(params_bad, ts.step, ts.nan_step),
+            nan_what=jnp.where(params_bad, len(NAN_QUANTITIES) - 1, ts.nan_what),
+        )
+
+    def train_chunk(ts: TrainState) -> tuple[TrainState, dict[str, jax.Array]]:
+        """``config.chunk_steps`` env steps with updates, then one evaluation (the segments
+        and the end of a chunk in one program; the host loop calls them separately)."""
+
+        def segment(carry, _):
+            return train_segment(*carry), None
+
+        segments = config.chunk_steps // config.segment_steps
+        (ts, sums), _ = jax.lax.scan(segment, (ts, zero_sums()), None, length=segments)
+        return finish_chunk(ts, sums)
 
     return Trainer(
         config=config,
@@ -358,4 +411,7 @@ def make_train(config: TrainConfig) -> Trainer:
         init=init,
         train_chunk=train_chunk,
         evaluate=evaluate,
+        zero_sums=zero_sums,
+        train_segment=train_segment,
+        finish_chunk=finish_chunk,
     )

@@ -11,6 +11,7 @@ checkpoint, so a long sweep can be completed after any interruption. Results liv
 from __future__ import annotations
 
 import argparse
+import json
 import sys
 import time
 from pathlib import Path
@@ -18,9 +19,10 @@ from pathlib import Path
 from autosafe_jax.config import TASK_DEFAULTS, WARMUP_ACTIONS, TrainConfig, paper_config
 from autosafe_jax.methods import method_names
 
-# The methods of the paper's Figure 4; the CBF filter (App. E.5), the AdaLam variants (E.3) and
+# The methods of the paper's Figure 4, AutoSafe, SAC and Simplex first (the comparison that
+# matters most is complete soonest); the CBF filter (App. E.5), the AdaLam variants (E.3) and
 # the temperature ablations (E.2) run when named in --methods.
-PAPER_METHODS = ("sac", "autosafe", "simplex", "adalam", "residual", "lyapunov", "lagrangian")
+PAPER_METHODS = ("autosafe", "sac", "simplex", "adalam", "residual", "lyapunov", "lagrangian")
 DEFAULT_DEVICES = 2
 
 
@@ -140,6 +142,20 @@ def warmup_warning(config: TrainConfig) -> str | None:
     )
 
 
+def seed_steps_left(config: TrainConfig, run_dir: Path) -> int:
+    """Seed-steps still to train for ``config`` in ``run_dir``: none when it finished, the
+    whole budget when it has no metrics yet, else what follows its last recorded chunk."""
+    if (run_dir / "done.json").exists():
+        return 0
+    metrics = run_dir / "metrics.jsonl"
+    done = 0
+    if metrics.exists():
+        lines = [ln for ln in metrics.read_text().splitlines() if ln.strip()]
+        if lines:
+            done = int(json.loads(lines[-1])["step"])
+    return config.seeds * (config.total_steps - done)
+
+
 def main(argv: list[str] | None = None) -> int:
     """Entry point: run (or resume, or skip) each method, then draw the task's figure."""
     args = build_parser().parse_args(argv)
@@ -156,10 +172,16 @@ def main(argv: list[str] | None = None) -> int:
         enable_compile_cache(args.compile_cache or out / ".jax_cache")
     started = time.perf_counter()
     configs = [sweep_config(args, method) for method in methods]  # all checked before any runs
-    for config in configs:
+    left = [seed_steps_left(c, out / args.task / c.method) for c in configs]
+    print(
+        f"sweep {args.task}: {', '.join(methods)} x {args.seeds} seeds; {sum(left):.3g} "
+        f"seed-steps to train ({sum(c.seeds * c.total_steps for c in configs):.3g} in all)",
+        file=sys.stderr,
+    )
+    for index, config in enumerate(configs):
         if (warning := warmup_warning(config)) is not None:
             print(warning, file=sys.stderr)
-        run(config, out / args.task / config.method)
+        run(config, out / args.task / config.method, later_seed_steps=sum(left[index + 1 :]))
     print(
         f"sweep {args.task}: {', '.join(methods)} x {args.seeds} seeds done in "
         f"{time.perf_counter() - started:.0f} s",

@@ -1,5 +1,6 @@
 """The sweep CLI's checks and its device setting (no training: that is test_train's job)."""
 
+import json
 import subprocess
 import sys
 
@@ -10,6 +11,7 @@ from experiments.sweep import PAPER_METHODS, main, parse_methods
 
 def test_methods_default_to_the_papers_and_unknown_names_list_the_valid_ones():
     assert parse_methods(None) == list(PAPER_METHODS)
+    assert PAPER_METHODS[:3] == ("autosafe", "sac", "simplex") and len(PAPER_METHODS) == 7
     assert parse_methods(" simplex, cbf ") == ["simplex", "cbf"]
     with pytest.raises(SystemExit, match=r"unknown method\(s\) \['simplx'\].*simplex"):
         parse_methods("sac,simplx")
@@ -70,3 +72,18 @@ def test_warmup_actions_default_to_the_tasks_and_the_option_overrides_them(capsy
     with pytest.raises(SystemExit):
         parse(["--task", "cartpole", "--warmup-actions", "zero"])
     assert "invalid choice: 'zero'" in capsys.readouterr().err
+
+
+def test_seed_steps_left_count_what_a_resumed_or_finished_run_still_needs(tmp_path):
+    from autosafe_jax.config import paper_config
+    from experiments.sweep import seed_steps_left
+
+    config = paper_config("glucose", "sac", seeds=3)
+    assert seed_steps_left(config, tmp_path / "new") == 3 * 100_000
+    resumed = tmp_path / "resumed"
+    resumed.mkdir()
+    rows = [{"chunk": c, "seed_index": 0, "step": 10_000 * (c + 1)} for c in range(4)]
+    (resumed / "metrics.jsonl").write_text("".join(json.dumps(r) + "\n" for r in rows))
+    assert seed_steps_left(config, resumed) == 3 * 60_000
+    (resumed / "done.json").write_text("{}")
+    assert seed_steps_left(config, resumed) == 0

@@ -67,6 +67,48 @@ def test_same_seed_gives_identical_numbers(two_seed_chunk):
         np.testing.assert_array_equal(value, again[name], err_msg=name)
 
 
+def test_segmented_chunk_equals_the_one_program_chunk():
+    """The host loop runs a chunk as segments (for progress lines); the one-program chunk scans
+    the same segments: the same state and metrics, bit for bit."""
+    config = tiny(seeds=2, segment_target_steps=100)
+    assert config.segment_steps == 100 and config.chunk_steps // config.segment_steps == 2
+    parallel = SeedParallel(make_train(config))
+    whole_state, whole = jax.device_get(parallel.chunk(parallel.initial_state()))
+    program, _ = parallel.compile_segmented(parallel.initial_state())
+    seen = []
+    state, parts = program(parallel.initial_state(), lambda s: seen.append(int(s.step[0])))
+    assert seen == [100]  # after every segment but the last
+    parts, state = jax.device_get(parts), jax.device_get(state)
+    for name, value in whole.items():
+        np.testing.assert_array_equal(parts[name], value, err_msg=name)
+    for a, b in zip(jax.tree.leaves(state), jax.tree.leaves(whole_state), strict=True):
+        np.testing.assert_array_equal(a, b)
+
+
+def test_segment_steps_divide_the_chunk_in_whole_blocks():
+    assert paper_config("cartpole").segment_steps == 500
+    three = smoke_config("cartpole", chunk_steps=300, eval_every=300, total_steps=300)
+    assert three.segment_steps == 300
+    six = smoke_config("cartpole", chunk_steps=600, eval_every=600, total_steps=600)
+    assert six.segment_steps == 300  # 600 > 500: two segments of 6 blocks
+    prime = smoke_config("cartpole", chunk_steps=550, eval_every=550, total_steps=550)
+    assert prime.segment_steps == 50  # 11 blocks: 550 > 500, so one block per segment
+
+
+def test_progress_lines_inside_a_chunk_name_steps_rate_eta_and_violations(tmp_path):
+    lines: list[str] = []
+    config = tiny(total_steps=400, chunk_steps=400, eval_every=400, segment_target_steps=100)
+    run(config, tmp_path / "run", log=lines.append, later_seed_steps=4000)
+    inside = [ln for ln in lines if "so far" in ln]
+    assert inside, lines
+    first = inside[0]
+    assert first.startswith("[cartpole/autosafe] step 100/400 (25%)")
+    assert "seed-steps/s" in first and "ETA " in first and ", sweep " in first
+    assert first.endswith("train violations so far 0")
+    end = [ln for ln in lines if "eval return" in ln]
+    assert len(end) == 1 and ", sweep " in end[0]
+
+
 def test_resume_equals_uninterrupted_and_skips_finished(tmp_path):
     from experiments.publish import main as publish_main
     from experiments.publish import publish_task, summarise
