@@ -129,7 +129,8 @@ def test_float32_env_step_matches_reference(reset_fn, step_fn):
     ref = _ref_rollout(_S0, actions, np.zeros(3))
     state, out = _state_at(reset_fn, _S0), []
     for a in actions:
-        state = step_fn(state, jnp.asarray(a, jnp.float32))
+        # The physics past the safety set too: clear ``done``, which would hold the state.
+        state = step_fn(state.replace(done=jnp.zeros_like(state.done)), jnp.asarray(a, jnp.float32))
         out.append(np.asarray(state.pipeline_state))
     np.testing.assert_allclose(np.array(out), ref, rtol=0, atol=5e-5)
 

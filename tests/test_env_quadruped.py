@@ -31,6 +31,8 @@ def env() -> Quadruped:
 
 def _rollout_fn(env: Quadruped, length: int):
     def one(params, rng, e0, gain, offset):
+        # Rollouts longer than an episode: no truncation, which would hold the state.
+        params = params.replace(episode_length=max(params.episode_length, length))
         state = env.reset_at(rng, e0, params)
 
         def body(s, _):
