@@ -35,10 +35,10 @@ ComposeFn = Callable[
     [jax.Array, jax.Array, jax.Array, jax.Array, SafetyConstants, MethodState, jax.Array],
     tuple[jax.Array, jax.Array, Extras, Extras],
 ]
-# shape_reward(reward (), e (n,), next_e (n,), constants) -> shaped reward ()
-RewardFn = Callable[[jax.Array, jax.Array, jax.Array, SafetyConstants], jax.Array]
-# cost(violation (), e (n,), next_e (n,), constants) -> cost ()
-CostFn = Callable[[jax.Array, jax.Array, jax.Array, SafetyConstants], jax.Array]
+# shape_reward(reward (), e (n,), next_e (n,), constants, state) -> shaped reward ()
+RewardFn = Callable[[jax.Array, jax.Array, jax.Array, SafetyConstants, Any], jax.Array]
+# cost(violation (), e (n,), next_e (n,), constants, state) -> cost ()
+CostFn = Callable[[jax.Array, jax.Array, jax.Array, SafetyConstants, Any], jax.Array]
 
 # Lyapunov shaping weight: r' = r + w (V(e) - V(e')), V(e) = e'Pe.
 LYAPUNOV_WEIGHT = 1.0
@@ -75,7 +75,7 @@ class MethodContext(NamedTuple):
     gamma: float
 
 
-def envelope_exit_cost(violation, e, next_e, c: SafetyConstants) -> jax.Array:
+def envelope_exit_cost(violation, e, next_e, c: SafetyConstants, state=None) -> jax.Array:
     """Cost 1 when the next state is outside the envelope (``e'Pe > 1``; every violation is)."""
     return (safety.risk(c.P, next_e) > 1.0).astype(jnp.float32)
 
@@ -98,12 +98,14 @@ class Method:
       cost_critic: static flag: train a cost critic and add ``cost_weight(state) * Q_c`` to the
         actor's loss.
       cost_weight: state -> () the multiplier on the cost critic (Lagrangian dual variable).
+      solo: static flag: never share a grid program (``stack_methods``) with other methods,
+        whose every step would then compute this method's costly composition too.
     """
 
     name: str
     summary: str
     compose: ComposeFn
-    shape_reward: RewardFn = lambda reward, e, next_e, c: reward
+    shape_reward: RewardFn = lambda reward, e, next_e, c, state: reward
     cost: CostFn = envelope_exit_cost
     init_state: Callable[[], MethodState] = dict
     update_state: Callable[[MethodState, MethodContext], MethodState] = lambda s, ctx: s
@@ -113,6 +115,7 @@ class Method:
     obs_extra: int = 0
     cost_critic: bool = False
     cost_weight: Callable[[MethodState], jax.Array] = lambda state: jnp.float32(0.0)
+    solo: bool = False
 
     def act(
         self,
@@ -300,7 +303,9 @@ def make_adalam(rule: str) -> dict[str, Any]:
 # --- Lyapunov shaping and SAC-Lagrangian --------------------------------------------------------
 
 
-def lyapunov_reward(reward, e, next_e, c: SafetyConstants, weight: float = LYAPUNOV_WEIGHT):
+def lyapunov_reward(
+    reward, e, next_e, c: SafetyConstants, state=None, weight: float = LYAPUNOV_WEIGHT
+):
     """``r + w (V(e) - V(e'))`` with ``V(e) = e'Pe``: a decrease of V is rewarded."""
     return reward + weight * (safety.risk(c.P, e) - safety.risk(c.P, next_e))
 
@@ -404,7 +409,10 @@ register(
 )
 register(
     Method(
-        "cbf", "CBF filter: min ||a - a_theta|| s.t. CBF rows (k = 0.5) and limits.", compose_cbf
+        "cbf",
+        "CBF filter: min ||a - a_theta|| s.t. CBF rows (k = 0.5) and limits.",
+        compose_cbf,
+        solo=True,  # a QP per action: too costly to compute for every member of a grid
     )
 )
 register(
@@ -435,3 +443,67 @@ register(
         make_compose_autosafe_scheduled("exp"),
     )
 )
+
+
+# --- Grids: several methods in one vmapped program ----------------------------------------------
+
+
+def grid_key(method: Method) -> tuple:
+    """Methods with equal keys can share one vmapped program (``stack_methods``): the same
+    observation size for the networks, cost critic or not, and method states of the same
+    structure, shapes and dtypes. A ``solo`` method's key is unique to it."""
+    state = jax.eval_shape(method.init_state)
+    leaves = tuple((x.shape, str(x.dtype)) for x in jax.tree.leaves(state))
+    solo = method.name if method.solo else None
+    return (method.obs_extra, method.cost_critic, str(jax.tree.structure(state)), leaves, solo)
+
+
+def stack_methods(methods: tuple[Method, ...]) -> Method:
+    """One Method that is any of ``methods`` (equal ``grid_key``): its state is
+    ``{"member": () int32 index into methods, "state": that method's state}`` and every
+    function dispatches on the member with ``lax.switch``. Vmapped over runs whose members
+    differ, the switch computes every member's branch and selects, so the networks and the SAC
+    update of all runs are batched together while each run follows its own method exactly."""
+    if len({grid_key(m) for m in methods}) != 1:
+        raise ValueError(
+            f"methods {[m.name for m in methods]} cannot share a program (grid_key differs)"
+        )
+
+    def dispatch(fn_of: Callable[[Method], Callable], state: MethodState, *args: Any) -> Any:
+        """``fn_of(member)(member_state, *args)``; fn_of(m) takes the member's state first."""
+        branches = [fn_of(m) for m in methods]
+        return jax.lax.switch(state["member"], branches, state["state"], *args)
+
+    def compose(a_theta, log_prob, e, temp_head, c, state, progress):
+        return dispatch(
+            lambda m: lambda s, a, lp, e_, t, p: m.compose(a, lp, e_, t, c, s, p),
+            state,
+            a_theta,
+            log_prob,
+            e,
+            temp_head,
+            progress,
+        )
+
+    def update_state(state, ctx):
+        new = dispatch(lambda m: lambda s: m.update_state(s, ctx), state)
+        return {"member": state["member"], "state": new}
+
+    first = methods[0]
+    return Method(
+        name="+".join(m.name for m in methods),
+        summary="grid of " + ", ".join(m.name for m in methods),
+        compose=compose,
+        shape_reward=lambda r, e, ne, c, state: dispatch(
+            lambda m: lambda s: m.shape_reward(r, e, ne, c, s), state
+        ),
+        cost=lambda v, e, ne, c, state: dispatch(lambda m: lambda s: m.cost(v, e, ne, c, s), state),
+        init_state=lambda: {"member": jnp.int32(0), "state": first.init_state()},
+        update_state=update_state,
+        observe=lambda obs, state, progress: dispatch(
+            lambda m: lambda s: m.observe(obs, s, progress), state
+        ),
+        obs_extra=first.obs_extra,
+        cost_critic=first.cost_critic,
+        cost_weight=lambda state: dispatch(lambda m: m.cost_weight, state),
+    )

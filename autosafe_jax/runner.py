@@ -88,28 +88,33 @@ class SeedParallel:
     and are dropped from every result), so any number of seeds works on any number of devices.
     """
 
-    def __init__(self, trainer: Trainer, devices: list[Any] | None = None) -> None:
+    def __init__(
+        self, trainer: Trainer, devices: list[Any] | None = None, runs: int | None = None
+    ) -> None:
+        """runs: the length of the vmapped axis before padding (default the config's seeds;
+        a grid's is all its members' seeds)."""
         self.trainer = trainer
         self.devices = list(devices or jax.local_devices())
-        seeds = trainer.config.seeds
-        self.num_devices = min(len(self.devices), seeds)
+        runs = trainer.config.seeds if runs is None else runs
+        self.num_devices = min(len(self.devices), runs)
         self.devices = self.devices[: self.num_devices]
-        self.padded = math.ceil(seeds / self.num_devices) * self.num_devices
+        self.padded = math.ceil(runs / self.num_devices) * self.num_devices
         self.mesh = Mesh(np.array(self.devices), ("seed",))
-        spec = PartitionSpec("seed")
-        self.sharding = NamedSharding(self.mesh, spec)
-
-        def sharded(fn: Callable) -> Callable:
-            return jax.shard_map(
-                jax.vmap(fn), mesh=self.mesh, in_specs=spec, out_specs=spec, check_vma=False
-            )
-
+        self.spec = PartitionSpec("seed")
+        self.sharding = NamedSharding(self.mesh, self.spec)
+        sharded = self.sharded
         self.init = jax.jit(sharded(trainer.init))
         self.chunk = jax.jit(sharded(trainer.train_chunk), donate_argnums=0)
         # The host loop's pieces of a chunk: running sums, a segment of steps, the chunk's end.
         self.zero_sums = jax.jit(sharded(lambda step: trainer.zero_sums()))
         self.segment = jax.jit(sharded(trainer.train_segment), donate_argnums=(0, 1))
         self.finish = jax.jit(sharded(trainer.finish_chunk), donate_argnums=(0, 1))
+
+    def sharded(self, fn: Callable) -> Callable:
+        """``fn`` (unbatched) vmapped over the run axis and sharded over the devices."""
+        return jax.shard_map(
+            jax.vmap(fn), mesh=self.mesh, in_specs=self.spec, out_specs=self.spec, check_vma=False
+        )
 
     def initial_state(self) -> TrainState:
         """Fresh state for every (padded) seed, laid out across the devices."""
@@ -225,18 +230,26 @@ def eta_text(config: TrainConfig, step: int, rate: float, later_seed_steps: int 
 
 
 def progress_line(
-    config: TrainConfig, rows: list[dict], rate: float, later_seed_steps: int = 0
+    config: TrainConfig,
+    rows: list[dict],
+    rate: float,
+    later_seed_steps: int = 0,
+    program: TrainConfig | None = None,
 ) -> str:
     """The line after a chunk: steps, seed-steps/s, ETA (run and sweep), eval return
-    (mean ± s.e. over seeds), training violations and the mean blend weight."""
+    (mean ± s.e. over seeds), training violations and the mean blend weight. ``program``: the
+    grid's configuration (``seeds`` = all its runs) when the run shares one; ``rate`` and the
+    ETA are then the program's."""
     returns = np.array([r["eval_return"] for r in rows])
     se = returns.std(ddof=1) / np.sqrt(len(returns)) if len(returns) > 1 else 0.0
     violations = sum(r["train_violations"] for r in rows)
     step = rows[0]["step"]
+    shared = program or config
+    who = f"{shared.seeds} runs of {shared.method}" if program else f"{config.seeds} seeds"
     return (
         f"[{config.task}/{config.method}] step {step}/{config.total_steps} "
         f"({100 * step / config.total_steps:.0f}%) | {rate:.0f} seed-steps/s "
-        f"({config.seeds} seeds) | {eta_text(config, step, rate, later_seed_steps)} | eval "
+        f"({who}) | {eta_text(shared, step, rate, later_seed_steps)} | eval "
         f"return {returns.mean():.2f} ± {se:.2f} | train violations {violations} | "
         f"lam {np.mean([r['lam_mean'] for r in rows]):.3f}"
     )
@@ -418,50 +431,78 @@ def run(
     )
     for chunk in range(first_chunk, last):
         start = time.perf_counter()
-        method_item = {}
         state, metrics = compiled(state, progress)
         metrics = jax.device_get(metrics)
         elapsed = time.perf_counter() - start
         check_finite(config, metrics, run_dir)
-        if jax.tree.leaves(state.agent.method_state):
-            # Saved beside the policy so load_policy can bind e.g. AdaLam's learned lam.
-            method_item = {"method_state": ocp.args.StandardSave(state.agent.method_state)}
         rows = metrics_rows(config, chunk, metrics)
         history.extend(rows)
-        manager.save(
-            chunk,
-            args=ocp.args.Composite(
-                state=ocp.args.StandardSave(without_empty(state)),
-                policy=ocp.args.StandardSave(state.agent.actor_params),
-                **method_item,
-                meta=ocp.args.JsonSave(
-                    {
-                        "history": history,
-                        "config": config.to_dict(),
-                        "padded_seeds": parallel.padded,
-                    }
-                ),
-            ),
-        )
-        manager.wait_until_finished()
+        save_chunk(manager, chunk, state, history, config, parallel.padded)
         write_atomic(run_dir / "metrics.jsonl", "".join(json.dumps(r) + "\n" for r in history))
         timing["chunk_s"].append(elapsed)
         rate = config.seeds * config.chunk_steps / elapsed
         log(progress_line(config, rows, rate, later_seed_steps))
     if last == config.num_chunks:
-        summary = {
-            "compile_s": compile_s,
-            "mean_chunk_s": float(np.mean(timing["chunk_s"])) if timing["chunk_s"] else None,
-            "seed_steps_per_s": (
-                config.seeds * config.chunk_steps / float(np.mean(timing["chunk_s"]))
-                if timing["chunk_s"]
-                else None
-            ),
-            "devices": parallel.num_devices,
-        }
-        write_atomic(done_path, json.dumps(summary, indent=2) + "\n")
+        write_done(
+            done_path,
+            compile_s,
+            timing["chunk_s"],
+            config.seeds * config.chunk_steps,
+            parallel.num_devices,
+        )
     manager.close()
     return history
+
+
+def save_chunk(
+    manager: ocp.CheckpointManager,
+    chunk: int,
+    state: TrainState,
+    history: list[dict],
+    config: TrainConfig,
+    padded: int,
+) -> None:
+    """Checkpoint ``chunk`` of one run: its whole state (leading axis ``padded`` >= seeds),
+    the policy, the method's state when it has one (so load_policy can bind e.g. AdaLam's
+    learned lam) and the metadata (metric history, config, padded seed count)."""
+    method_item = {}
+    if jax.tree.leaves(state.agent.method_state):
+        method_item = {"method_state": ocp.args.StandardSave(state.agent.method_state)}
+    manager.save(
+        chunk,
+        args=ocp.args.Composite(
+            state=ocp.args.StandardSave(without_empty(state)),
+            policy=ocp.args.StandardSave(state.agent.actor_params),
+            **method_item,
+            meta=ocp.args.JsonSave(
+                {"history": history, "config": config.to_dict(), "padded_seeds": padded}
+            ),
+        ),
+    )
+    manager.wait_until_finished()
+
+
+def write_done(
+    path: Path,
+    compile_s: float,
+    chunk_s: list[float],
+    seed_steps_per_chunk: int,
+    devices: int,
+    program: str | None = None,
+) -> None:
+    """``done.json`` of a finished run: compile time, mean chunk time, seed-steps/s of the
+    program that trained it, devices, and ``program`` (the grid's methods, when it shared
+    one)."""
+    mean = float(np.mean(chunk_s)) if chunk_s else None
+    summary = {
+        "compile_s": compile_s,
+        "mean_chunk_s": mean,
+        "seed_steps_per_s": seed_steps_per_chunk / mean if mean else None,
+        "devices": devices,
+    }
+    if program is not None:
+        summary["program"] = program
+    write_atomic(path, json.dumps(summary, indent=2) + "\n")
 
 
 def read_metrics(run_dir: str | Path) -> list[dict]:

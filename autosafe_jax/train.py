@@ -18,7 +18,7 @@ from flax import struct
 import envs_mjx
 from autosafe_jax import buffer as replay
 from autosafe_jax.config import TrainConfig
-from autosafe_jax.methods import get_method
+from autosafe_jax.methods import Method, get_method
 from autosafe_jax.policy import SafetyConstants, make_constants, squashed_gaussian
 from autosafe_jax.sac import Agent, AgentState, Transition, make_agent
 from envs_mjx.base import AutoResetWrapper, EnvState, SafeEnv
@@ -91,11 +91,13 @@ def make_env(config: TrainConfig) -> SafeEnv:
     )
 
 
-def make_train(config: TrainConfig) -> Trainer:
-    """Build the pure training functions for ``config`` (loads the task's envelope once)."""
+def make_train(config: TrainConfig, method: Method | None = None) -> Trainer:
+    """Build the pure training functions for ``config`` (loads the task's envelope once).
+
+    ``method`` (default: the registry's ``config.method``) may be a ``stack_methods`` grid."""
     from lmi.envelope import load_envelope
 
-    method = get_method(config.method)
+    method = get_method(config.method) if method is None else method
     env = make_env(config)
     train_env = AutoResetWrapper(env)
     envelope = load_envelope(config.task)
@@ -188,8 +190,9 @@ def make_train(config: TrainConfig) -> Trainer:
         )
         next_env = train_env.step(env_state, action)
         final_e = next_env.info["final_safety_state"]
-        reward = method.shape_reward(next_env.reward, env_state.safety_state, final_e, constants)
-        cost = method.cost(next_env.violation, env_state.safety_state, final_e, constants)
+        e = env_state.safety_state
+        reward = method.shape_reward(next_env.reward, e, final_e, constants, ms)
+        cost = method.cost(next_env.violation, e, final_e, constants, ms)
         transition = Transition(
             obs=obs,
             safety_state=env_state.safety_state,

@@ -102,6 +102,12 @@ def build_parser() -> argparse.ArgumentParser:
         "only with the same device count, because XLA picks kernels by the per-device batch; "
         "on a GPU or TPU this is ignored",
     )
+    parser.add_argument(
+        "--one-method-at-a-time",
+        action="store_true",
+        help="train each method in its own program, one after another (the default trains "
+        "methods that can share one together: autosafe_jax.grid)",
+    )
     parser.add_argument("--no-plot", action="store_true", help="skip the Figure 4 plot")
     parser.add_argument(
         "--compile-cache",
@@ -165,6 +171,7 @@ def main(argv: list[str] | None = None) -> int:
         )
     methods = parse_methods(args.methods)
     use_cpu_devices(args.devices)
+    from autosafe_jax.grid import group_runs, run_grid
     from autosafe_jax.runner import enable_compile_cache, run
 
     out = Path(args.out)
@@ -178,10 +185,30 @@ def main(argv: list[str] | None = None) -> int:
         f"seed-steps to train ({sum(c.seeds * c.total_steps for c in configs):.3g} in all)",
         file=sys.stderr,
     )
-    for index, config in enumerate(configs):
+    for config in configs:
         if (warning := warmup_warning(config)) is not None:
             print(warning, file=sys.stderr)
-        run(config, out / args.task / config.method, later_seed_steps=sum(left[index + 1 :]))
+    run_dirs = [out / args.task / c.method for c in configs]
+    for config, run_dir in zip(configs, run_dirs, strict=True):
+        if (run_dir / "done.json").exists():
+            print(f"[{args.task}/{config.method}] already finished in {run_dir}", file=sys.stderr)
+    if args.one_method_at_a_time:
+        programs = [[i] for i, d in enumerate(run_dirs) if not (d / "done.json").exists()]
+    else:
+        programs = group_runs(configs, run_dirs)
+        print(
+            "programs: " + "; ".join("+".join(configs[i].method for i in p) for p in programs),
+            file=sys.stderr,
+        )
+    for number, members in enumerate(programs):
+        later = sum(left[i] for p in programs[number + 1 :] for i in p)
+        if len(members) == 1:
+            (i,) = members
+            run(configs[i], run_dirs[i], later_seed_steps=later)
+        else:
+            chosen = [configs[i] for i in members]
+            run_grid(chosen, [run_dirs[i] for i in members], later_seed_steps=later)
+
     print(
         f"sweep {args.task}: {', '.join(methods)} x {args.seeds} seeds done in "
         f"{time.perf_counter() - started:.0f} s",

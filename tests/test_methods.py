@@ -226,6 +226,8 @@ def test_lyapunov_shaping_rewards_a_decrease_of_v():
     dv = float(safety.risk(c.P, far) - safety.risk(c.P, near))
     assert np.isclose(float(towards), 1.0 + dv) and np.isclose(float(away), 1.0 - dv)
     assert get_method("lyapunov").shape_reward is lyapunov_reward
+    shaped = get_method("lyapunov").shape_reward(jnp.float32(1.0), far, near, c, {})
+    assert float(shaped) == float(towards)
 
 
 def test_scheduled_temperatures_and_ablation_blend():

@@ -1,0 +1,267 @@
+"""Several methods of one task trained in one program: the runs (method, seed) are one vmapped
+axis, sharded over the devices, so every env step and SAC update of all of them is batched.
+
+The methods share a program through ``methods.stack_methods`` (``lax.switch`` on each run's
+member index); only methods with equal ``methods.grid_key`` can (same network input size,
+cost critic or not, same method-state shapes; CBF never), which ``group_runs`` sorts out.
+Each method keeps its own run directory in exactly the single-method layout of
+``autosafe_jax.runner``: ``config.json``, ``metrics.jsonl``, ``checkpoints/`` (its seeds' states
+only, stored as ``padded_seeds = seeds``) and ``done.json`` (with ``"program"`` naming the
+grid). So a grid run resumes as a grid or alone, ``load_policy`` and the plots read it as
+usual, and a method trained alone resumes in a grid.
+
+A method's numbers in the grid agree with its numbers alone to float32 rounding, not bit for
+bit: the grid's program is a different XLA program (other batch sizes, the switch's selects
+fused into the method's arithmetic), whose vectorised transcendental functions and fusions
+round differently in the last bit; trajectories then drift apart as any float perturbation
+does (``tests/test_grid.py`` measures it).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import sys
+import time
+from collections.abc import Callable
+from pathlib import Path
+from typing import Any
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from autosafe_jax.config import TrainConfig
+from autosafe_jax.methods import get_method, grid_key, stack_methods
+from autosafe_jax.runner import (
+    InChunkProgress,
+    SeedParallel,
+    _manager,
+    check_config,
+    check_finite,
+    metrics_rows,
+    progress_line,
+    restore_checkpoint,
+    save_chunk,
+    seed_keys,
+    write_atomic,
+    write_done,
+)
+from autosafe_jax.train import TrainState, make_train
+
+
+def common_config(configs: list[TrainConfig]) -> TrainConfig:
+    """The shared configuration of a grid's members (``method`` is the first member's); every
+    other field must be equal, else a ``ValueError`` names the fields that differ."""
+    base = configs[0]
+    for other in configs[1:]:
+        diff = [k for k in dataclasses.replace(other, method=base.method).differences(base)]
+        if diff:
+            raise ValueError(
+                f"{base.method} and {other.method} cannot share a grid: their configs differ "
+                f"in {diff}"
+            )
+    return base
+
+
+class GridParallel(SeedParallel):
+    """``SeedParallel`` over the runs of several methods: run ``r`` is seed ``seed_index[r]`` of
+    member ``member[r]`` (``configs[member[r]]``); padding repeats the last run and is dropped.
+
+    ``member_state(state, m)`` gives member ``m``'s standalone ``TrainState`` (its seeds only,
+    its own method state); ``join(states)`` lays standalone states out as the grid's state.
+    """
+
+    def __init__(self, configs: list[TrainConfig], devices: list[Any] | None = None) -> None:
+        base = common_config(configs)
+        self.configs = list(configs)
+        self.stacked = stack_methods(tuple(get_method(c.method) for c in configs))
+        trainer = make_train(base, self.stacked)
+        member = [m for m, c in enumerate(configs) for _ in range(c.seeds)]
+        runs = len(member)
+        super().__init__(trainer, devices, runs=runs)
+        pad = self.padded - runs
+        self.member = np.asarray(member + [member[-1]] * pad, np.int32)
+        self.rows = [np.flatnonzero(self.member[:runs] == m) for m in range(len(configs))]
+
+        def init(key: jax.Array, member: jax.Array) -> TrainState:
+            ts = trainer.init(key)
+            inner = ts.agent.method_state["state"]
+            return ts.replace(
+                agent=ts.agent.replace(method_state={"member": member, "state": inner})
+            )
+
+        self.init = jax.jit(self.sharded(init))
+
+    @property
+    def runs(self) -> int:
+        """Real runs (all members' seeds), without padding."""
+        return sum(c.seeds for c in self.configs)
+
+    def keys(self) -> jax.Array:
+        """(padded, 2) PRNG keys: each member's seeds as ``seed_keys`` gives them alone."""
+        keys = jnp.concatenate([seed_keys(c, c.seeds) for c in self.configs])
+        return jnp.concatenate([keys, jnp.repeat(keys[-1:], self.padded - self.runs, 0)])
+
+    def initial_state(self) -> TrainState:
+        """Fresh state of every run, laid out across the devices."""
+        keys = jax.device_put(self.keys(), self.sharding)
+        return self.init(keys, jax.device_put(jnp.asarray(self.member), self.sharding))
+
+    def abstract_state(self) -> Any:
+        """Shapes, dtypes and shardings of the grid's state."""
+        keys = jax.ShapeDtypeStruct((self.padded, 2), jnp.uint32, sharding=self.sharding)
+        members = jax.ShapeDtypeStruct((self.padded,), jnp.int32, sharding=self.sharding)
+        shapes = jax.eval_shape(self.init, keys, members)
+        return jax.tree.map(
+            lambda s: jax.ShapeDtypeStruct(s.shape, s.dtype, sharding=self.sharding), shapes
+        )
+
+    def member_state(self, state: TrainState, m: int) -> TrainState:
+        """Member ``m``'s standalone state (its seeds' rows, its own method state) as arrays
+        on the first device, copied from the devices' shards one member at a time (a grid's
+        replay buffers can be gigabytes; a device-side gather would need a collective)."""
+        device = self.devices[0]
+        rows = self.rows[m]
+        mine = jax.tree.map(lambda x: jax.device_put(host_rows(x, rows), device), state)
+        return mine.replace(agent=mine.agent.replace(method_state=mine.agent.method_state["state"]))
+
+    def join(self, states: list[TrainState]) -> TrainState:
+        """The grid's state from each member's standalone state (seeds rows first)."""
+        grid_rows = []
+        for m, (config, ts) in enumerate(zip(self.configs, states, strict=True)):
+            ts = jax.tree.map(lambda x, n=config.seeds: np.asarray(x)[:n], ts)
+            member = np.full((config.seeds,), m, np.int32)
+            ms = {"member": member, "state": ts.agent.method_state}
+            grid_rows.append(ts.replace(agent=ts.agent.replace(method_state=ms)))
+        joined = jax.tree.map(lambda *xs: np.concatenate(xs), *grid_rows)
+        pad = self.padded - self.runs
+
+        def lay_out(x: np.ndarray) -> jax.Array:
+            return jax.device_put(np.concatenate([x, np.repeat(x[-1:], pad, 0)]), self.sharding)
+
+        return jax.tree.map(lay_out, joined)
+
+
+def host_rows(x: jax.Array, rows: np.ndarray) -> np.ndarray:
+    """Rows ``rows`` (ascending) of a run-sharded array ``x`` as numpy, read shard by shard
+    (only those rows are copied)."""
+    parts = []
+    for shard in sorted(x.addressable_shards, key=lambda sh: sh.index[0].start or 0):
+        data = np.asarray(shard.data)
+        start = shard.index[0].start or 0
+        mine = rows[(rows >= start) & (rows < start + data.shape[0])] - start
+        if mine.size:
+            parts.append(data[mine])
+    return np.concatenate(parts)
+
+
+def group_runs(configs: list[TrainConfig], run_dirs: list[Path]) -> list[list[int]]:
+    """Indices of ``configs`` grouped into programs, in order of first appearance: runs share a
+    group when their methods have equal ``grid_key`` and they stand at the same point (no
+    checkpoint yet, or the same latest chunk). Finished runs (``done.json``) are left out."""
+    groups: dict[tuple, list[int]] = {}
+    for index, (config, run_dir) in enumerate(zip(configs, run_dirs, strict=True)):
+        if (run_dir / "done.json").exists():
+            continue
+        key = (grid_key(get_method(config.method)), latest_chunk(run_dir))
+        groups.setdefault(key, []).append(index)
+    return list(groups.values())
+
+
+def latest_chunk(run_dir: Path) -> int | None:
+    """The latest checkpointed chunk of ``run_dir`` (None without one)."""
+    if not (run_dir / "checkpoints").is_dir():
+        return None
+    manager = _manager(run_dir)
+    try:
+        return manager.latest_step()
+    finally:
+        manager.close()
+
+
+def restore_members(
+    parallel: GridParallel, managers: list, chunk: int
+) -> tuple[TrainState, list[list[dict]]]:
+    """The grid's state from each member's checkpoint ``chunk``, and their metric histories."""
+    states, histories = [], []
+    for config, manager in zip(parallel.configs, managers, strict=True):
+        alone = SeedParallel(make_train(config), parallel.devices)
+        state, meta = restore_checkpoint(manager, chunk, alone)
+        states.append(state)
+        histories.append(meta["history"])
+    return parallel.join(states), histories
+
+
+def member_metrics(parallel: GridParallel, metrics: dict, m: int) -> dict:
+    """Member ``m``'s rows of a chunk's metrics (arrays of shape (its seeds,))."""
+    return {name: np.asarray(v)[parallel.rows[m]] for name, v in metrics.items()}
+
+
+def run_grid(
+    configs: list[TrainConfig],
+    run_dirs: list[str | Path],
+    *,
+    log: Callable[[str], None] | None = None,
+    max_chunks: int | None = None,
+    later_seed_steps: int = 0,
+) -> list[list[dict]]:
+    """Train ``configs`` (one task, several methods, equal ``grid_key``, all fresh or all at
+    the same checkpoint) together in one program, each in its own run directory; returns each
+    member's metric rows. ``max_chunks`` and ``later_seed_steps`` as in ``runner.run``."""
+    run_dirs = [Path(d) for d in run_dirs]
+    log = log or (lambda line: print(line, file=sys.stderr, flush=True))
+    for config, run_dir in zip(configs, run_dirs, strict=True):
+        run_dir.mkdir(parents=True, exist_ok=True)
+        check_config(config, run_dir)
+    parallel = GridParallel(configs)
+    base, name = configs[0], parallel.stacked.name
+    label = f"[{base.task}/{name}]"
+    managers = [_manager(d) for d in run_dirs]
+    latest = {m.latest_step() for m in managers}
+    if len(latest) != 1:
+        raise ValueError(f"{label} members stand at different chunks {sorted(latest, key=str)}")
+    (latest,) = latest
+    if latest is None:
+        state, histories, first_chunk = parallel.initial_state(), [[] for _ in configs], 0
+    else:
+        state, histories = restore_members(parallel, managers, latest)
+        first_chunk = latest + 1
+        log(f"{label} resuming after chunk {latest}")
+    program, compile_s = parallel.compile_segmented(state)
+    log(
+        f"{label} compiled one chunk of {base.chunk_steps} steps x {parallel.runs} runs "
+        f"({len(configs)} methods) on {parallel.num_devices} device(s) in {compile_s:.1f} s"
+    )
+    shown = dataclasses.replace(base, method=name, seeds=parallel.runs)
+    progress = InChunkProgress(shown, log, later_seed_steps)
+    progress.start(first_chunk * base.chunk_steps)
+    chunk_s: list[float] = []
+    last = base.num_chunks if max_chunks is None else min(base.num_chunks, first_chunk + max_chunks)
+    for chunk in range(first_chunk, last):
+        start = time.perf_counter()
+        state, metrics = program(state, progress)
+        metrics = jax.device_get(metrics)
+        chunk_s.append(time.perf_counter() - start)
+        rate = parallel.runs * base.chunk_steps / chunk_s[-1]
+        for m, (config, run_dir) in enumerate(zip(configs, run_dirs, strict=True)):
+            mine = member_metrics(parallel, metrics, m)
+            check_finite(config, mine, run_dir)
+            rows = metrics_rows(config, chunk, mine)
+            histories[m].extend(rows)
+            mine_state = parallel.member_state(state, m)
+            save_chunk(managers[m], chunk, mine_state, histories[m], config, config.seeds)
+            del mine_state
+            text = "".join(json.dumps(r) + "\n" for r in histories[m])
+            write_atomic(run_dir / "metrics.jsonl", text)
+            log(progress_line(config, rows, rate, later_seed_steps, program=shown))
+    if last == base.num_chunks:
+        steps = parallel.runs * base.chunk_steps
+        for run_dir in run_dirs:
+            write_done(run_dir / "done.json", compile_s, chunk_s, steps, parallel.num_devices, name)
+    for manager in managers:
+        manager.close()
+    return histories
+
+
+__all__ = ["GridParallel", "common_config", "group_runs", "latest_chunk", "run_grid"]

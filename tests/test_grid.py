@@ -1,0 +1,137 @@
+"""Several methods in one program: the stacked method dispatches exactly, a member's numbers
+agree with its run alone, and the per-method run directories behave as single-method ones
+(resume as a grid or alone, load_policy, done.json naming the program)."""
+
+from __future__ import annotations
+
+import json
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from autosafe_jax import load_policy
+from autosafe_jax.config import smoke_config
+from autosafe_jax.grid import GridParallel, group_runs, run_grid
+from autosafe_jax.methods import MethodContext, get_method, grid_key, stack_methods
+from autosafe_jax.runner import read_metrics, run
+from autosafe_jax.train import make_train
+
+GRID = ("autosafe", "sac", "simplex", "residual", "lyapunov")
+
+
+def test_grid_keys_put_the_papers_methods_into_three_programs():
+    keys = {name: grid_key(get_method(name)) for name in GRID}
+    assert len(set(keys.values())) == 1
+    others = ("adalam", "lagrangian", "cbf", "adalam-learned")
+    assert all(grid_key(get_method(n)) != keys["sac"] for n in others)
+    assert len({grid_key(get_method(n)) for n in others}) == len(others)
+    with pytest.raises(ValueError, match="cannot share a program"):
+        stack_methods((get_method("sac"), get_method("lagrangian")))
+
+
+def test_stacked_method_is_each_member_exactly():
+    methods = tuple(get_method(n) for n in GRID)
+    grid = stack_methods(methods)
+    c = make_train(smoke_config("cartpole")).constants
+    runs, batch = len(GRID), 16
+    keys = jax.random.split(jax.random.PRNGKey(3), 4)
+    a_theta = jax.random.uniform(keys[0], (runs, batch, 1), minval=-30.0, maxval=30.0)
+    log_prob = jax.random.normal(keys[1], (runs, batch))
+    e = 0.3 * jax.random.normal(keys[2], (runs, batch, 4))
+    temp = jax.random.normal(keys[3], (runs, batch))
+    states = {"member": jnp.arange(runs, dtype=jnp.int32), "state": {}}
+    progress = jnp.float32(0.4)
+
+    def composed(a, lp, e_, t, member):
+        return grid.compose(a, lp, e_, t, c, {"member": member, "state": {}}, progress)
+
+    stacked = jax.jit(jax.vmap(composed))(a_theta, log_prob, e, temp, states["member"])
+    for m, method in enumerate(methods):
+        alone = method.compose(a_theta[m], log_prob[m], e[m], temp[m], c, {}, progress)
+        for got, want in zip(jax.tree.leaves(stacked), jax.tree.leaves(alone), strict=True):
+            # 1e-6: e'Pe is a product, which vmapped XLA may sum in another order.
+            np.testing.assert_allclose(got[m], want, rtol=1e-6, atol=1e-6, err_msg=method.name)
+        shaped = grid.shape_reward(
+            jnp.float32(1.0), e[m, 0], e[m, 1], c, {"member": jnp.int32(m), "state": {}}
+        )
+        want = method.shape_reward(jnp.float32(1.0), e[m, 0], e[m, 1], c, {})
+        np.testing.assert_allclose(shaped, want, rtol=1e-6, err_msg=method.name)
+    assert float(get_method("lyapunov").shape_reward(1.0, e[0, 0], e[0, 1], c, {})) != 1.0
+
+
+def test_stacked_state_update_and_cost_weight_follow_the_member():
+    learned = get_method("adalam-learned")
+    grid = stack_methods((learned, learned))
+    ctx = MethodContext(
+        q=lambda a: -jnp.sum((a - 1.0) ** 2, axis=-1),
+        a_theta=jnp.zeros((4, 1)),
+        a_safe=jnp.ones((4, 1)),
+        e=jnp.zeros((4, 2)),
+        cost_value=jnp.zeros(4),
+        progress=jnp.float32(0.0),
+        gamma=0.99,
+    )
+    state = {"member": jnp.int32(1), "state": {"lam": jnp.float32(0.5)}}
+    new = grid.update_state(state, ctx)
+    assert int(new["member"]) == 1
+    np.testing.assert_allclose(new["state"]["lam"], learned.update_state({"lam": 0.5}, ctx)["lam"])
+
+
+def _configs(names, **overrides):
+    return [smoke_config("cartpole", n, seeds=2, **overrides) for n in names]
+
+
+def test_a_member_in_the_grid_agrees_with_its_run_alone(tmp_path):
+    """SAC and Lyapunov over a whole smoke run (150 updates) agree to float rounding; AutoSafe
+    (uniform warm-up actions blended near the envelope's boundary: chaotic) over a short one."""
+    names = ("sac", "lyapunov", "autosafe")
+    grid = run_grid(
+        _configs(names, total_steps=200), [tmp_path / "grid" / n for n in names], log=print
+    )
+    for m, name in enumerate(names):
+        alone = run(_configs([name], total_steps=200)[0], tmp_path / "alone" / name, log=print)
+        # AutoSafe: its losses drift by several percent over the run; the evaluation and the
+        # mean blend weight stay within a few percent (seen: 0.1 % and 1.2 %).
+        keys = ("eval_return", "lam_mean", "critic_loss", "train_return", "actor_loss")
+        keys, rtol = (keys[:2], 3e-2) if name == "autosafe" else (keys, 1e-3)
+        for g, a in zip(grid[m], alone, strict=True):
+            assert g["step"] == a["step"] and g["seed"] == a["seed"]
+            assert g["train_violations"] == a["train_violations"], name
+            for key in keys:
+                np.testing.assert_allclose(
+                    g[key], a[key], rtol=rtol, atol=1e-6, err_msg=f"{name} {key}"
+                )
+
+
+def test_grid_run_directories_resume_alone_or_as_grid_and_load(tmp_path):
+    names = ("autosafe", "simplex")
+    configs = _configs(names, total_steps=400)
+    dirs = [tmp_path / n for n in names]
+    run_grid(configs, dirs, log=lambda _: None, max_chunks=1)
+    assert [len(read_metrics(d)) for d in dirs] == [2, 2]
+    assert group_runs(configs, dirs) == [[0, 1]]  # both after chunk 0
+    # One member finishes alone (a grid-made checkpoint holds only its seeds: 2, not padded).
+    alone = run(configs[0], dirs[0], log=lambda _: None)
+    assert [r["step"] for r in alone] == [200, 200, 400, 400]
+    assert group_runs(configs, dirs) == [[1]]
+    run_grid([configs[1]], [dirs[1]], log=lambda _: None)  # a grid of one resumes too
+    done = json.loads((dirs[1] / "done.json").read_text())
+    assert done["program"] == "simplex" and "program" not in json.loads(
+        (dirs[0] / "done.json").read_text()
+    )
+    policy = load_policy(dirs[1], seed_index=1)
+    state = policy.env.reset(jax.random.PRNGKey(0))
+    action, extras = policy(state.obs, state.safety_state, jax.random.PRNGKey(1))
+    assert action.shape == (1,) and np.isfinite(float(extras["risk"]))
+
+
+def test_grid_pads_only_to_the_device_count_and_keeps_seeds():
+    configs = _configs(("sac", "autosafe", "simplex"))
+    parallel = GridParallel(configs)
+    assert parallel.runs == 6 and parallel.padded % parallel.num_devices == 0
+    assert parallel.padded - parallel.runs < parallel.num_devices
+    keys = np.asarray(parallel.keys())
+    np.testing.assert_array_equal(keys[0], keys[2])  # seed 0 of sac and of autosafe
+    assert list(parallel.member[: parallel.runs]) == [0, 0, 1, 1, 2, 2]
