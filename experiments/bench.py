@@ -34,7 +34,9 @@ from datetime import datetime, timezone
 from pathlib import Path
 from typing import Any
 
-SECTIONS = ("flops", "peak", "headline", "scaling", "tasks", "quadruped")
+SECTIONS = ("flops", "peak", "headline", "scaling", "tasks", "quadruped", "grid")
+PAPER_METHODS = "autosafe,sac,simplex,adalam,residual,lyapunov,lagrangian"
+QUADROTOR_PANEL_SEED_STEPS = 7 * 5 * 1_000_000  # Figure 4's quadrotor panel (Table 2)
 MATMUL_SHAPES = {  # name: (lhs, rhs, contraction) for the dense layers of width 256, batch 128
     "fwd (128,256)@(256,256)": "fwd",
     "bwd-input (128,256)@(256,256)^T": "bwd_input",
@@ -134,6 +136,88 @@ def train_point(spec: dict[str, Any]) -> dict[str, Any]:
         "baseline_rss_mb": baseline,
         "peak_rss_mb": peak_rss_mb(),
         "executable_memory": memory_stats(compiled),
+    }
+
+
+def program_point(spec: dict[str, Any]) -> dict[str, Any]:
+    """Compile and time one program of a sweep: ``spec["methods"]`` (one: the single-method
+    ``SeedParallel``; several: their ``GridParallel``) x ``seeds`` at the task's paper sizes,
+    whole jitted chunks of ``chunk_steps`` after ``warm_chunks`` untimed ones."""
+    import jax
+
+    from autosafe_jax.config import paper_config
+    from autosafe_jax.grid import GridParallel
+    from autosafe_jax.runner import SeedParallel
+    from autosafe_jax.train import make_train
+
+    chunk = spec["chunk_steps"]
+    chunks = spec["warm_chunks"] + spec["timed_chunks"]
+    overrides = dict(
+        seeds=spec["seeds"], chunk_steps=chunk, eval_every=chunk, total_steps=chunk * chunks
+    )
+    if spec.get("buffer_size"):
+        overrides["buffer_size"] = spec["buffer_size"]
+    configs = [paper_config(spec["task"], m, **overrides) for m in spec["methods"]]
+    if len(configs) == 1:
+        parallel = SeedParallel(make_train(configs[0]))
+        runs = configs[0].seeds
+    else:
+        parallel = GridParallel(configs)
+        runs = parallel.runs
+    state = jax.block_until_ready(parallel.initial_state())
+    compiled, compile_s = parallel.compile(state)
+    name = "+".join(spec["methods"])
+    log(f"{spec['task']}/{name}: {runs} runs compiled in {compile_s:.1f} s")
+    times = []
+    for i in range(chunks):
+        start = time.perf_counter()
+        state, metrics = compiled(state)
+        jax.block_until_ready((state, metrics))
+        times.append(time.perf_counter() - start)
+        rate = runs * chunk / times[-1]
+        log(f"  chunk {i + 1}/{chunks}: {times[-1]:.2f} s ({rate:.0f} seed-steps/s)")
+    timed = times[spec["warm_chunks"] :]
+    return {
+        **spec,
+        "runs": runs,
+        "padded_runs": parallel.padded,
+        "devices": parallel.num_devices,
+        "compile_s": compile_s,
+        "chunk_s": timed,
+        "seed_steps_per_s": runs * chunk / statistics.median(timed),
+        "peak_rss_mb": peak_rss_mb(),
+    }
+
+
+def sweep_programs(task: str, methods: list[str], grid: bool) -> list[list[str]]:
+    """The programs a sweep of ``methods`` runs: each method alone, or grouped by grid_key."""
+    if not grid:
+        return [[m] for m in methods]
+    from autosafe_jax.methods import get_method, grid_key
+
+    groups: dict[tuple, list[str]] = {}
+    for method in methods:
+        groups.setdefault(grid_key(get_method(method)), []).append(method)
+    return list(groups.values())
+
+
+def grid_comparison(points: dict[str, list[dict[str, Any]]]) -> dict[str, Any]:
+    """Seed-steps/s of a whole sweep both ways (total seed-steps over total timed chunk time
+    of its programs, compile excluded) and their ratio."""
+
+    def rate(rows: list[dict[str, Any]]) -> float | None:
+        if any("error" in r for r in rows):
+            return None
+        steps = sum(r["runs"] * r["chunk_steps"] * len(r["chunk_s"]) for r in rows)
+        return steps / sum(sum(r["chunk_s"]) for r in rows)
+
+    grid, single = rate(points["grid"]), rate(points["single"])
+    return {
+        "grid_seed_steps_per_s": grid,
+        "single_seed_steps_per_s": single,
+        "grid_speedup": grid / single if grid and single else None,
+        "grid_compile_s": sum(r.get("compile_s", 0.0) for r in points["grid"]),
+        "programs": points,
     }
 
 
@@ -308,6 +392,7 @@ WORKERS = {
     "flops": flops_point,
     "peak": peak_point,
     "env_step": env_step_point,
+    "program": program_point,
 }
 
 
@@ -459,7 +544,50 @@ def report(result: dict[str, Any]) -> str:
             )
     if result.get("quadruped"):
         parts.append(quadruped_report(result["quadruped"], update_flops, peak))
+    if result.get("grid"):
+        parts.append(grid_report(result["grid"]))
     return "\n".join(parts)
+
+
+def grid_report(section: dict[str, Any]) -> str:
+    """The grid-vs-single rows: each program's seed-steps/s, the sweeps' rates and ratio."""
+    rows = []
+    for task, numbers in section.items():
+        for mode in ("grid", "single"):
+            for point in numbers["programs"][mode]:
+                rows.append(
+                    [
+                        task,
+                        mode,
+                        "+".join(point["methods"]),
+                        point.get("runs"),
+                        point.get("compile_s"),
+                        point.get("seed_steps_per_s"),
+                    ]
+                )
+        rows.append(
+            [
+                task,
+                "grid sweep",
+                "all",
+                "",
+                numbers["grid_compile_s"],
+                numbers["grid_seed_steps_per_s"],
+            ]
+        )
+        rows.append([task, "single sweep", "all", "", "", numbers["single_seed_steps_per_s"]])
+    lines = [
+        "\ngrid vs one method at a time:",
+        format_table(["task", "mode", "program", "runs", "compile s", "seed-steps/s"], rows),
+    ]
+    for task, numbers in section.items():
+        speedup = numbers["grid_speedup"]
+        lines.append(f"{task}: grid_speedup {speedup:.2f}x" if speedup else f"{task}: failed")
+        if "panel_hours" in numbers:
+            lines.append(
+                f"{task}: Figure-4 panel at the grid's rate: {numbers['panel_hours']:.1f} h"
+            )
+    return "\n".join(lines)
 
 
 def paper_budget_hours(point: dict[str, Any], methods: int) -> float | None:
@@ -553,6 +681,15 @@ def build_parser() -> argparse.ArgumentParser:
         default=None,
         help="JSON output (default docs/bench/bench.json; --quick: runs/bench-quick.json)",
     )
+    parser.add_argument(
+        "--grid-tasks", default="cartpole,quadrotor", help="tasks of the grid-vs-single section"
+    )
+    parser.add_argument(
+        "--grid-methods", default=PAPER_METHODS, help="methods of the grid-vs-single section"
+    )
+    parser.add_argument(
+        "--grid-seeds", type=int, default=5, help="seeds per method in the grid section"
+    )
     parser.add_argument("--worker", default=None, help=argparse.SUPPRESS)
     return parser
 
@@ -564,6 +701,7 @@ def apply_quick(args: argparse.Namespace) -> None:
     args.tasks = args.tasks or "cartpole"
     args.matmul_reps, args.update_reps = 20, 10
     args.quadruped_chunk_steps, args.env_steps = 100, 20
+    args.grid_tasks, args.grid_methods, args.grid_seeds = "cartpole", "autosafe,sac,adalam", 2
 
 
 def run_sections(args: argparse.Namespace) -> dict[str, Any]:
@@ -621,7 +759,42 @@ def run_sections(args: argparse.Namespace) -> dict[str, Any]:
             "env_step": [measure(dict(steps, batch=b), 1) for b in counts],
             "train": [train(s, 1000 if args.quick else None, "quadruped", **chunk) for s in counts],
         }
+    if "grid" in sections:
+        result["grid"] = grid_section(args)
+        cartpole = result["grid"].get("cartpole", {})
+        for key in ("grid_seed_steps_per_s", "single_seed_steps_per_s", "grid_speedup"):
+            result[key] = cartpole.get(key)
     return result
+
+
+def grid_section(args: argparse.Namespace) -> dict[str, Any]:
+    """Per task, the same sweep (``--grid-methods`` x ``--grid-seeds``) as the grid's programs
+    and one method at a time, side by side in this run; for the quadrotor also the hours its
+    Figure-4 panel takes at the grid's rate."""
+    methods = args.grid_methods.split(",")
+    out: dict[str, Any] = {}
+    for task in args.grid_tasks.split(","):
+        points: dict[str, list[dict[str, Any]]] = {}
+        for mode in ("grid", "single"):
+            points[mode] = []
+            for program in sweep_programs(task, methods, mode == "grid"):
+                log(f"{mode} program {task}/{'+'.join(program)}")
+                spec = dict(
+                    kind="program",
+                    task=task,
+                    methods=program,
+                    seeds=args.grid_seeds,
+                    chunk_steps=args.chunk_steps,
+                    warm_chunks=args.warm_chunks,
+                    timed_chunks=1 if args.quick else args.timed_chunks,
+                    buffer_size=1000 if args.quick else None,
+                )
+                points[mode].append(measure(spec, args.devices))
+        out[task] = grid_comparison(points)
+        if task == "quadrotor" and out[task]["grid_seed_steps_per_s"]:
+            rate = out[task]["grid_seed_steps_per_s"]
+            out[task]["panel_hours"] = QUADROTOR_PANEL_SEED_STEPS / rate / 3600
+    return out
 
 
 def machine_meta(args: argparse.Namespace) -> dict[str, Any]:
@@ -645,6 +818,18 @@ def machine_meta(args: argparse.Namespace) -> dict[str, Any]:
     }
 
 
+def merged(result: dict[str, Any], out: Path, args: argparse.Namespace) -> dict[str, Any]:
+    """``result`` to write to ``out``: with ``--only`` some sections, the file's other sections
+    are kept and ``meta["measured"][section]`` says when and how each new one was taken."""
+    if args.only == ",".join(SECTIONS) or not out.exists():
+        return result
+    previous = json.loads(out.read_text())
+    meta = dict(previous.get("meta", {}))
+    measured = dict(meta.get("measured", {}))
+    measured.update({k: result["meta"] for k in result if k != "meta"})
+    return {**previous, **result, "meta": {**meta, "measured": measured}}
+
+
 def main(argv: list[str] | None = None) -> None:
     args = build_parser().parse_args(argv)
     if args.worker:
@@ -656,7 +841,7 @@ def main(argv: list[str] | None = None) -> None:
     result = run_sections(args)
     from autosafe_jax.runner import write_atomic
 
-    write_atomic(out, json.dumps(result, indent=2) + "\n")
+    write_atomic(out, json.dumps(merged(result, out, args), indent=2) + "\n")
     print(report(result))
     log(f"wrote {out}")
 

@@ -1,7 +1,12 @@
-"""The benchmark harness: the numpy cart-pole port used by the peers matches the JAX task, and
-the pure helpers of ``experiments.bench`` (no torch, no subprocesses, a few seconds)."""
+"""The benchmark harness: the numpy cart-pole port used by the peers matches the JAX task, the
+pure helpers of ``experiments.bench``, and the grid section end to end at tiny sizes."""
 
 from __future__ import annotations
+
+import json
+import subprocess
+import sys
+from pathlib import Path
 
 import jax
 import jax.numpy as jnp
@@ -10,6 +15,8 @@ import numpy as np
 import envs_mjx
 from experiments import bench
 from experiments.cartpole_np import NumpyCartPole, observation, reward, rk4_hold, violated
+
+ROOT = Path(__file__).parent.parent
 
 
 def test_numpy_cartpole_step_matches_jax_env():
@@ -84,3 +91,43 @@ def test_quadruped_report_and_paper_budget():
     text = bench.quadruped_report(section, None, None)
     assert "5 seed(s) x 5e+05 steps" in text and "900" in text
     assert "2.8 h per method, 19.4 h for the 7 paper methods" in text
+
+
+def test_grid_programs_and_the_sweep_rate_both_ways():
+    methods = bench.PAPER_METHODS.split(",")
+    assert bench.sweep_programs("cartpole", methods, grid=True) == [
+        ["autosafe", "sac", "simplex", "residual", "lyapunov"],
+        ["adalam"],
+        ["lagrangian"],
+    ]
+    assert bench.sweep_programs("cartpole", methods, grid=False) == [[m] for m in methods]
+
+    def point(runs, seconds):
+        return {"runs": runs, "chunk_steps": 1000, "chunk_s": [seconds], "compile_s": 1.0}
+
+    # grid: 30 runs x 1000 steps in 60 s; single: 30 runs x 1000 steps in 6 x 15 s.
+    numbers = bench.grid_comparison(
+        {"grid": [point(25, 50.0), point(5, 10.0)], "single": [point(5, 15.0)] * 6}
+    )
+    assert numbers["grid_seed_steps_per_s"] == 500.0
+    assert numbers["single_seed_steps_per_s"] == 30_000 / 90.0
+    assert abs(numbers["grid_speedup"] - 1.5) < 1e-12 and numbers["grid_compile_s"] == 2.0
+    failed = bench.grid_comparison({"grid": [{"error": "exit 1"}], "single": [point(5, 1.0)]})
+    assert failed["grid_speedup"] is None
+
+
+def test_quick_grid_section_writes_the_issue_keys_and_keeps_other_sections(tmp_path):
+    out = tmp_path / "bench.json"
+    out.write_text(json.dumps({"meta": {"when": "earlier"}, "peak": {"kept": True}}))
+    done = subprocess.run(
+        [sys.executable, "-m", "experiments.bench", "--quick", "--only", "grid", "--out", str(out)],
+        capture_output=True,
+        text=True,
+        cwd=ROOT,
+    )
+    assert done.returncode == 0, done.stderr[-3000:]
+    result = json.loads(out.read_text())
+    assert result["peak"] == {"kept": True} and result["meta"]["when"] == "earlier"
+    assert result["grid_speedup"] > 0 and result["grid_seed_steps_per_s"] > 0
+    assert result["single_seed_steps_per_s"] > 0 and "grid" in result["meta"]["measured"]
+    assert "grid_speedup" in done.stdout
