@@ -3,7 +3,9 @@ axis, sharded over the devices, so every env step and SAC update of all of them 
 
 The methods share a program through ``methods.stack_methods`` (``lax.switch`` on each run's
 member index); only methods with equal ``methods.grid_key`` can (same network input size,
-cost critic or not, same method-state shapes; CBF never), which ``group_runs`` sorts out.
+cost critic or not, same method-state shapes; CBF never), which ``group_runs`` sorts out,
+in programs of at most ``RUNS_PER_DEVICE`` runs per device (more runs per program were slower
+here).
 Each method keeps its own run directory in exactly the single-method layout of
 ``autosafe_jax.runner``: ``config.json``, ``metrics.jsonl``, ``checkpoints/`` (its seeds' states
 only, stored as ``padded_seeds = seeds``) and ``done.json`` (with ``"program"`` naming the
@@ -156,17 +158,49 @@ def host_rows(x: jax.Array, rows: np.ndarray) -> np.ndarray:
     return np.concatenate(parts)
 
 
-def group_runs(configs: list[TrainConfig], run_dirs: list[Path]) -> list[list[int]]:
+# Runs per device at which a grid program is fastest on this machine's 2 cores (make bench,
+# grid section, paper sizes): 5 (10 runs of two methods: 472 seed-steps/s on cart-pole, 522 on
+# the quadrotor, against 353-466 for one method's 5 seeds padded to 6) beats 13 (25 runs of
+# five methods: 404 and 363), where the runs' weights and optimiser states no longer stay in
+# cache between the vmapped operations.
+RUNS_PER_DEVICE = 5
+
+
+def split_by_capacity(group: list[int], seeds: list[int], capacity: int) -> list[list[int]]:
+    """``group`` (indices, in order) cut into consecutive programs of at most ``capacity`` runs
+    (``seeds[i]`` runs each; a member bigger than the capacity gets a program of its own)."""
+    programs: list[list[int]] = []
+    runs = 0
+    for index in group:
+        if programs and runs + seeds[index] <= capacity:
+            programs[-1].append(index)
+            runs += seeds[index]
+        else:
+            programs.append([index])
+            runs = seeds[index]
+    return programs
+
+
+def group_runs(
+    configs: list[TrainConfig],
+    run_dirs: list[Path],
+    devices: int = 1,
+    per_device: int = RUNS_PER_DEVICE,
+) -> list[list[int]]:
     """Indices of ``configs`` grouped into programs, in order of first appearance: runs share a
-    group when their methods have equal ``grid_key`` and they stand at the same point (no
-    checkpoint yet, or the same latest chunk). Finished runs (``done.json``) are left out."""
+    program when their methods have equal ``grid_key``, they stand at the same point (no
+    checkpoint yet, or the same latest chunk) and together they fit ``per_device`` runs on each
+    of ``devices``. Finished runs (``done.json``) are left out."""
     groups: dict[tuple, list[int]] = {}
     for index, (config, run_dir) in enumerate(zip(configs, run_dirs, strict=True)):
         if (run_dir / "done.json").exists():
             continue
         key = (grid_key(get_method(config.method)), latest_chunk(run_dir))
         groups.setdefault(key, []).append(index)
-    return list(groups.values())
+    seeds = [c.seeds for c in configs]
+    capacity = per_device * devices
+    programs = [p for g in groups.values() for p in split_by_capacity(g, seeds, capacity)]
+    return sorted(programs, key=lambda p: p[0])
 
 
 def latest_chunk(run_dir: Path) -> int | None:
@@ -264,4 +298,12 @@ def run_grid(
     return histories
 
 
-__all__ = ["GridParallel", "common_config", "group_runs", "latest_chunk", "run_grid"]
+__all__ = [
+    "RUNS_PER_DEVICE",
+    "GridParallel",
+    "common_config",
+    "group_runs",
+    "latest_chunk",
+    "run_grid",
+    "split_by_capacity",
+]

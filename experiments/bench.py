@@ -189,16 +189,19 @@ def program_point(spec: dict[str, Any]) -> dict[str, Any]:
     }
 
 
-def sweep_programs(task: str, methods: list[str], grid: bool) -> list[list[str]]:
-    """The programs a sweep of ``methods`` runs: each method alone, or grouped by grid_key."""
+def sweep_programs(
+    task: str, methods: list[str], grid: bool, seeds: int = 5, devices: int = 2
+) -> list[list[str]]:
+    """The programs a fresh sweep of ``methods`` runs: each method alone, or as the sweep's
+    grid groups them (``autosafe_jax.grid.group_runs``)."""
     if not grid:
         return [[m] for m in methods]
-    from autosafe_jax.methods import get_method, grid_key
+    from autosafe_jax.config import paper_config
+    from autosafe_jax.grid import group_runs
 
-    groups: dict[tuple, list[str]] = {}
-    for method in methods:
-        groups.setdefault(grid_key(get_method(method)), []).append(method)
-    return list(groups.values())
+    configs = [paper_config(task, m, seeds=seeds) for m in methods]
+    nowhere = [Path("/nonexistent") / m for m in methods]
+    return [[methods[i] for i in p] for p in group_runs(configs, nowhere, devices)]
 
 
 def grid_comparison(points: dict[str, list[dict[str, Any]]]) -> dict[str, Any]:
@@ -777,7 +780,8 @@ def grid_section(args: argparse.Namespace) -> dict[str, Any]:
         points: dict[str, list[dict[str, Any]]] = {}
         for mode in ("grid", "single"):
             points[mode] = []
-            for program in sweep_programs(task, methods, mode == "grid"):
+            grid = mode == "grid"
+            for program in sweep_programs(task, methods, grid, args.grid_seeds, args.devices):
                 log(f"{mode} program {task}/{'+'.join(program)}")
                 spec = dict(
                     kind="program",

@@ -195,7 +195,9 @@ def main(argv: list[str] | None = None) -> int:
     if args.one_method_at_a_time:
         programs = [[i] for i, d in enumerate(run_dirs) if not (d / "done.json").exists()]
     else:
-        programs = group_runs(configs, run_dirs)
+        import jax
+
+        programs = group_runs(configs, run_dirs, len(jax.local_devices()))
         print(
             "programs: " + "; ".join("+".join(configs[i].method for i in p) for p in programs),
             file=sys.stderr,

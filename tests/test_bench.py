@@ -95,7 +95,14 @@ def test_quadruped_report_and_paper_budget():
 
 def test_grid_programs_and_the_sweep_rate_both_ways():
     methods = bench.PAPER_METHODS.split(",")
-    assert bench.sweep_programs("cartpole", methods, grid=True) == [
+    assert bench.sweep_programs("cartpole", methods, grid=True, seeds=5, devices=2) == [
+        ["autosafe", "sac"],
+        ["simplex", "residual"],
+        ["adalam"],
+        ["lyapunov"],
+        ["lagrangian"],
+    ]
+    assert bench.sweep_programs("cartpole", methods, grid=True, seeds=1, devices=2) == [
         ["autosafe", "sac", "simplex", "residual", "lyapunov"],
         ["adalam"],
         ["lagrangian"],

@@ -13,7 +13,7 @@ import pytest
 
 from autosafe_jax import load_policy
 from autosafe_jax.config import smoke_config
-from autosafe_jax.grid import GridParallel, group_runs, run_grid
+from autosafe_jax.grid import GridParallel, group_runs, run_grid, split_by_capacity
 from autosafe_jax.methods import MethodContext, get_method, grid_key, stack_methods
 from autosafe_jax.runner import read_metrics, run
 from autosafe_jax.train import make_train
@@ -125,6 +125,13 @@ def test_grid_run_directories_resume_alone_or_as_grid_and_load(tmp_path):
     state = policy.env.reset(jax.random.PRNGKey(0))
     action, extras = policy(state.obs, state.safety_state, jax.random.PRNGKey(1))
     assert action.shape == (1,) and np.isfinite(float(extras["risk"]))
+
+
+def test_programs_hold_at_most_the_runs_per_device_that_measured_fastest():
+    seeds = [5, 5, 5, 2, 20]
+    assert split_by_capacity([0, 1, 2, 3, 4], seeds, 10) == [[0, 1], [2, 3], [4]]
+    assert split_by_capacity([0, 1, 2], seeds, 4) == [[0], [1], [2]]
+    assert split_by_capacity([3, 3, 3], seeds, 10) == [[3, 3, 3]]
 
 
 def test_grid_pads_only_to_the_device_count_and_keeps_seeds():
