@@ -282,12 +282,15 @@ class InChunkProgress:
         return self.config.seeds * (step - self.first_step) / elapsed
 
     def __call__(self, state: TrainState) -> None:
+        # Read the step first: that waits for the segment to finish. Without the wait, the
+        # host would queue every segment of a chunk at once (dispatch is asynchronous) and
+        # report only at its start.
+        step = int(np.asarray(jax.device_get(state.step))[0])
         now = time.perf_counter()
         if self.last_report is not None and now - self.last_report < self.every_s:
             return
         self.last_report = now
         seeds = self.config.seeds
-        step = int(np.asarray(jax.device_get(state.step))[0])
         violations = int(np.asarray(jax.device_get(state.violations))[:seeds].sum())
         c = self.config
         self.log(

@@ -86,6 +86,22 @@ def cost_stats(compiled: Any) -> dict[str, float]:
     }
 
 
+def time_chunks(compiled: Any, state: Any, chunks: int, seed_steps: int) -> list[float]:
+    """Seconds of each of ``chunks`` consecutive calls of the compiled chunk from ``state``
+    (``seed_steps`` per chunk, for the log line)."""
+    import jax
+
+    times = []
+    for i in range(chunks):
+        start = time.perf_counter()
+        state, metrics = compiled(state)
+        jax.block_until_ready((state, metrics))
+        times.append(time.perf_counter() - start)
+        rate = seed_steps / times[-1]
+        log(f"  chunk {i + 1}/{chunks}: {times[-1]:.2f} s ({rate:.0f} seed-steps/s)")
+    return times
+
+
 def train_point(spec: dict[str, Any]) -> dict[str, Any]:
     """Compile and time the training chunk for one (task, method, seeds, buffer) point."""
     import jax
@@ -112,14 +128,7 @@ def train_point(spec: dict[str, Any]) -> dict[str, Any]:
         f"{config.task}/{config.method} seeds={config.seeds} buffer={config.buffer_size}: "
         f"compiled in {compile_s:.1f} s on {parallel.num_devices} device(s)"
     )
-    times = []
-    for i in range(chunks):
-        start = time.perf_counter()
-        state, metrics = compiled(state)
-        jax.block_until_ready((state, metrics))
-        times.append(time.perf_counter() - start)
-        rate = config.seeds * chunk / times[-1]
-        log(f"  chunk {i + 1}/{chunks}: {times[-1]:.2f} s ({rate:.0f} seed-steps/s)")
+    times = time_chunks(compiled, state, chunks, config.seeds * chunk)
     timed = times[spec["warm_chunks"] :]
     chunk_s = statistics.median(timed)
     return {
@@ -168,14 +177,7 @@ def program_point(spec: dict[str, Any]) -> dict[str, Any]:
     compiled, compile_s = parallel.compile(state)
     name = "+".join(spec["methods"])
     log(f"{spec['task']}/{name}: {runs} runs compiled in {compile_s:.1f} s")
-    times = []
-    for i in range(chunks):
-        start = time.perf_counter()
-        state, metrics = compiled(state)
-        jax.block_until_ready((state, metrics))
-        times.append(time.perf_counter() - start)
-        rate = runs * chunk / times[-1]
-        log(f"  chunk {i + 1}/{chunks}: {times[-1]:.2f} s ({rate:.0f} seed-steps/s)")
+    times = time_chunks(compiled, state, chunks, runs * chunk)
     timed = times[spec["warm_chunks"] :]
     return {
         **spec,
@@ -704,7 +706,7 @@ def apply_quick(args: argparse.Namespace) -> None:
     args.tasks = args.tasks or "cartpole"
     args.matmul_reps, args.update_reps = 20, 10
     args.quadruped_chunk_steps, args.env_steps = 100, 20
-    args.grid_tasks, args.grid_methods, args.grid_seeds = "cartpole", "autosafe,sac,adalam", 2
+    args.grid_tasks, args.grid_methods, args.grid_seeds = "cartpole", "autosafe,sac", 2
 
 
 def run_sections(args: argparse.Namespace) -> dict[str, Any]:

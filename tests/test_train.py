@@ -14,6 +14,7 @@ from autosafe_jax import load_policy
 from autosafe_jax.config import TrainConfig, paper_config, smoke_config
 from autosafe_jax.runner import (
     ConfigMismatchError,
+    InChunkProgress,
     SeedParallel,
     TrainingDivergedError,
     read_metrics,
@@ -93,6 +94,30 @@ def test_segment_steps_divide_the_chunk_in_whole_blocks():
     assert six.segment_steps == 300  # 600 > 500: two segments of 6 blocks
     prime = smoke_config("cartpole", chunk_steps=550, eval_every=550, total_steps=550)
     assert prime.segment_steps == 50  # 11 blocks: 550 > 500, so one block per segment
+
+
+def test_progress_waits_for_each_segment_even_when_it_prints_nothing():
+    """Every call reads the segment's step (a device sync), so the host cannot queue a whole
+    chunk's segments at once and report only at the start."""
+    read = []
+
+    class Segment:
+        violations = np.zeros(1, np.int32)
+
+        def __init__(self, step):
+            self._step = step
+
+        @property
+        def step(self):
+            read.append(self._step)
+            return np.array([self._step])
+
+    lines: list[str] = []
+    progress = InChunkProgress(tiny(), lines.append, every_s=3600.0)
+    progress.start(0)
+    for step in (100, 200, 300):
+        progress(Segment(step))
+    assert read == [100, 200, 300] and len(lines) == 1 and "step 100/600" in lines[0]
 
 
 def test_progress_lines_inside_a_chunk_name_steps_rate_eta_and_violations(tmp_path):
