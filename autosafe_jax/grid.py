@@ -158,11 +158,11 @@ def host_rows(x: jax.Array, rows: np.ndarray) -> np.ndarray:
     return np.concatenate(parts)
 
 
-# Runs per device at which a grid program is fastest on this machine's 2 cores (make bench,
-# grid section, paper sizes): 5 (10 runs of two methods: 472 seed-steps/s on cart-pole, 522 on
-# the quadrotor, against 353-466 for one method's 5 seeds padded to 6) beats 13 (25 runs of
-# five methods: 404 and 363), where the runs' weights and optimiser states no longer stay in
-# cache between the vmapped operations.
+# Runs per device at which a grid program was fastest on this machine's 2 cores (make bench,
+# grid section, paper sizes; README "The grid against one method at a time"): 5 (two methods'
+# 10 runs, 1.07-1.19x their methods alone) beats 13 (five methods' 25 runs: 1.02x on cart-pole,
+# 0.88x on the quadrotor), where the runs' weights and optimiser states no longer stay in cache
+# between the vmapped operations.
 RUNS_PER_DEVICE = 5
 
 
