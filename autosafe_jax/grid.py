@@ -159,10 +159,10 @@ def host_rows(x: jax.Array, rows: np.ndarray) -> np.ndarray:
 
 
 # Runs per device at which a grid program was fastest on this machine's 2 cores (make bench,
-# grid section, paper sizes; README "The grid against one method at a time"): 5 (two methods'
-# 10 runs, 1.07-1.19x their methods alone) beats 13 (five methods' 25 runs: 1.02x on cart-pole,
-# 0.88x on the quadrotor), where the runs' weights and optimiser states no longer stay in cache
-# between the vmapped operations.
+# grid section, paper sizes; docs/performance.md, "The grid against one method at a time"):
+# 5 (two methods' 10 runs, 1.07-1.19x their methods alone) beats 13 (five methods' 25 runs:
+# 1.02x on cart-pole, 0.88x on the quadrotor), where the runs' weights and optimiser states no
+# longer stay in cache between the vmapped operations.
 RUNS_PER_DEVICE = 5
 
 

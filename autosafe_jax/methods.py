@@ -11,7 +11,7 @@ the same extras keys (``lam``, ``T``, ``risk``, ``a_theta``, ``a_safe``, ``inter
 Log-densities: where the composition is affine and invertible in ``a_theta`` (AutoSafe, AdaLam)
 the exact change of variables is used; where it is not (Simplex's switch, the Residual's clip,
 the CBF projection) the entropy term is that of the learned policy, ``log pi_theta(a_theta)``.
-The README section "Methods" lists every formula and constant.
+docs/training.md, section "Methods", lists every formula and constant.
 """
 
 from __future__ import annotations
