@@ -147,7 +147,9 @@ TASK_DEFAULTS: dict[str, dict[str, Any]] = {
     ),
     # Table 2 lists a 5e6 buffer for 5e5 steps: a FIFO buffer larger than the run never wraps,
     # so 5e5 trains identically, without 9 GB of RAM (6 padded seeds) and of every checkpoint.
-    "quadruped": dict(buffer_size=500_000, alpha=0.005, total_steps=500_000, episode_length=3000),
+    # Table 2 gives 3000 steps per episode at 200 Hz: the same 15 s are 750 steps of our 50-Hz
+    # policy (envs_mjx.quadruped: the policy holds its action for 4 controller steps).
+    "quadruped": dict(buffer_size=500_000, alpha=0.005, total_steps=500_000, episode_length=750),
 }
 
 

@@ -22,7 +22,6 @@ does (``tests/test_grid.py`` measures it).
 from __future__ import annotations
 
 import dataclasses
-import json
 import sys
 import time
 from collections.abc import Callable
@@ -32,6 +31,7 @@ from typing import Any
 import jax
 import jax.numpy as jnp
 import numpy as np
+import orbax.checkpoint as ocp
 
 from autosafe_jax.config import TrainConfig
 from autosafe_jax.methods import get_method, grid_key, stack_methods
@@ -40,13 +40,11 @@ from autosafe_jax.runner import (
     SeedParallel,
     _manager,
     check_config,
-    check_finite,
-    metrics_rows,
+    last_chunk,
     progress_line,
+    record_chunk,
     restore_checkpoint,
-    save_chunk,
     seed_keys,
-    write_atomic,
     write_done,
 )
 from autosafe_jax.train import TrainState, make_train
@@ -232,6 +230,25 @@ def member_metrics(parallel: GridParallel, metrics: dict, m: int) -> dict:
     return {name: np.asarray(v)[parallel.rows[m]] for name, v in metrics.items()}
 
 
+def start_members(
+    parallel: GridParallel,
+    managers: list[ocp.CheckpointManager],
+    label: str,
+    log: Callable[[str], None],
+) -> tuple[TrainState, list[list[dict]], int]:
+    """The grid state to train from (fresh, or every member's latest checkpoint, which must be
+    the same chunk), each member's metric rows so far, and the next chunk's index."""
+    latest = {m.latest_step() for m in managers}
+    if len(latest) != 1:
+        raise ValueError(f"{label} members stand at different chunks {sorted(latest, key=str)}")
+    (latest,) = latest
+    if latest is None:
+        return parallel.initial_state(), [[] for _ in managers], 0
+    state, histories = restore_members(parallel, managers, latest)
+    log(f"{label} resuming after chunk {latest}")
+    return state, histories, latest + 1
+
+
 def run_grid(
     configs: list[TrainConfig],
     run_dirs: list[str | Path],
@@ -252,16 +269,7 @@ def run_grid(
     base, name = configs[0], parallel.stacked.name
     label = f"[{base.task}/{name}]"
     managers = [_manager(d) for d in run_dirs]
-    latest = {m.latest_step() for m in managers}
-    if len(latest) != 1:
-        raise ValueError(f"{label} members stand at different chunks {sorted(latest, key=str)}")
-    (latest,) = latest
-    if latest is None:
-        state, histories, first_chunk = parallel.initial_state(), [[] for _ in configs], 0
-    else:
-        state, histories = restore_members(parallel, managers, latest)
-        first_chunk = latest + 1
-        log(f"{label} resuming after chunk {latest}")
+    state, histories, first_chunk = start_members(parallel, managers, label, log)
     program, compile_s = parallel.compile_segmented(state)
     log(
         f"{label} compiled one chunk of {base.chunk_steps} steps x {parallel.runs} runs "
@@ -271,7 +279,7 @@ def run_grid(
     progress = InChunkProgress(shown, log, later_seed_steps)
     progress.start(first_chunk * base.chunk_steps)
     chunk_s: list[float] = []
-    last = base.num_chunks if max_chunks is None else min(base.num_chunks, first_chunk + max_chunks)
+    last = last_chunk(base, first_chunk, max_chunks)
     for chunk in range(first_chunk, last):
         start = time.perf_counter()
         state, metrics = program(state, progress)
@@ -279,15 +287,16 @@ def run_grid(
         chunk_s.append(time.perf_counter() - start)
         rate = parallel.runs * base.chunk_steps / chunk_s[-1]
         for m, (config, run_dir) in enumerate(zip(configs, run_dirs, strict=True)):
-            mine = member_metrics(parallel, metrics, m)
-            check_finite(config, mine, run_dir)
-            rows = metrics_rows(config, chunk, mine)
-            histories[m].extend(rows)
-            mine_state = parallel.member_state(state, m)
-            save_chunk(managers[m], chunk, mine_state, histories[m], config, config.seeds)
-            del mine_state
-            text = "".join(json.dumps(r) + "\n" for r in histories[m])
-            write_atomic(run_dir / "metrics.jsonl", text)
+            rows = record_chunk(
+                config,
+                run_dir,
+                managers[m],
+                chunk,
+                parallel.member_state(state, m),
+                member_metrics(parallel, metrics, m),
+                histories[m],
+                config.seeds,
+            )
             log(progress_line(config, rows, rate, later_seed_steps, program=shown))
     if last == base.num_chunks:
         steps = parallel.runs * base.chunk_steps

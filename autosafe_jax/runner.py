@@ -399,26 +399,9 @@ def run(
         log(f"[{config.task}/{config.method}] already finished in {run_dir}; skipping")
         return read_metrics(run_dir)
 
-    trainer = make_train(config)
-    parallel = SeedParallel(trainer)
+    parallel = SeedParallel(make_train(config))
     manager = _manager(run_dir)
-    history: list[dict] = []
-    latest = manager.latest_step()
-    if latest is None:
-        state = parallel.initial_state()
-        first_chunk = 0
-    else:
-        state, meta = restore_checkpoint(manager, latest, parallel)
-        history = meta["history"]
-        first_chunk = latest + 1
-        layout = ""
-        if meta.get("padded_seeds", parallel.padded) != parallel.padded:
-            layout = (
-                f" (checkpoint held {meta['padded_seeds']} padded seeds; re-laid out as "
-                f"{parallel.padded} on {parallel.num_devices} device(s))"
-            )
-        log(f"[{config.task}/{config.method}] resuming after chunk {latest} from {run_dir}{layout}")
-
+    state, history, first_chunk = start_state(config, run_dir, parallel, manager, log)
     compiled, compile_s = parallel.compile_segmented(state)
     log(
         f"[{config.task}/{config.method}] compiled one chunk of {config.chunk_steps} steps x "
@@ -426,35 +409,77 @@ def run(
     )
     progress = InChunkProgress(config, log, later_seed_steps)
     progress.start(first_chunk * config.chunk_steps)
-    timing = {"compile_s": compile_s, "chunk_s": []}
-    last = (
-        config.num_chunks
-        if max_chunks is None
-        else min(config.num_chunks, first_chunk + max_chunks)
-    )
+    chunk_s: list[float] = []
+    last = last_chunk(config, first_chunk, max_chunks)
     for chunk in range(first_chunk, last):
         start = time.perf_counter()
         state, metrics = compiled(state, progress)
         metrics = jax.device_get(metrics)
-        elapsed = time.perf_counter() - start
-        check_finite(config, metrics, run_dir)
-        rows = metrics_rows(config, chunk, metrics)
-        history.extend(rows)
-        save_chunk(manager, chunk, state, history, config, parallel.padded)
-        write_atomic(run_dir / "metrics.jsonl", "".join(json.dumps(r) + "\n" for r in history))
-        timing["chunk_s"].append(elapsed)
-        rate = config.seeds * config.chunk_steps / elapsed
+        chunk_s.append(time.perf_counter() - start)
+        rows = record_chunk(
+            config, run_dir, manager, chunk, state, metrics, history, parallel.padded
+        )
+        rate = config.seeds * config.chunk_steps / chunk_s[-1]
         log(progress_line(config, rows, rate, later_seed_steps))
     if last == config.num_chunks:
-        write_done(
-            done_path,
-            compile_s,
-            timing["chunk_s"],
-            config.seeds * config.chunk_steps,
-            parallel.num_devices,
-        )
+        steps = config.seeds * config.chunk_steps
+        write_done(done_path, compile_s, chunk_s, steps, parallel.num_devices)
     manager.close()
     return history
+
+
+def start_state(
+    config: TrainConfig,
+    run_dir: Path,
+    parallel: SeedParallel,
+    manager: ocp.CheckpointManager,
+    log: Callable[[str], None],
+) -> tuple[TrainState, list[dict], int]:
+    """The state to train from: fresh, or the latest checkpoint in ``run_dir`` (re-laid out on
+    this process's devices); with the metric rows so far and the next chunk's index."""
+    latest = manager.latest_step()
+    if latest is None:
+        return parallel.initial_state(), [], 0
+    state, meta = restore_checkpoint(manager, latest, parallel)
+    layout = ""
+    if meta.get("padded_seeds", parallel.padded) != parallel.padded:
+        layout = (
+            f" (checkpoint held {meta['padded_seeds']} padded seeds; re-laid out as "
+            f"{parallel.padded} on {parallel.num_devices} device(s))"
+        )
+    log(f"[{config.task}/{config.method}] resuming after chunk {latest} from {run_dir}{layout}")
+    return state, meta["history"], latest + 1
+
+
+def last_chunk(config: TrainConfig, first_chunk: int, max_chunks: int | None) -> int:
+    """One past the last chunk this call trains: the run's end, or ``max_chunks`` after
+    ``first_chunk`` (to simulate an interruption)."""
+    if max_chunks is None:
+        return config.num_chunks
+    return min(config.num_chunks, first_chunk + max_chunks)
+
+
+def record_chunk(
+    config: TrainConfig,
+    run_dir: Path,
+    manager: ocp.CheckpointManager,
+    chunk: int,
+    state: TrainState,
+    metrics: dict,
+    history: list[dict],
+    padded: int,
+) -> list[dict]:
+    """Keep a finished chunk: stop on non-finite metrics, append its rows to ``history`` (in
+    place), checkpoint ``state`` and rewrite ``metrics.jsonl``; returns the chunk's rows.
+
+    ``metrics``: host arrays with a leading seed axis; ``padded``: the state's seed rows.
+    """
+    check_finite(config, metrics, run_dir)
+    rows = metrics_rows(config, chunk, metrics)
+    history.extend(rows)
+    save_chunk(manager, chunk, state, history, config, padded)
+    write_atomic(run_dir / "metrics.jsonl", "".join(json.dumps(r) + "\n" for r in history))
+    return rows
 
 
 def save_chunk(

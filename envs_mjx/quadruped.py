@@ -10,9 +10,12 @@ model inside ``step``, so terrains vmap with the environments.
 
 Control: the action (6,) is a desired body acceleration (heading-frame linear, m/s^2; angular,
 rad/s^2) that ``envs_mjx.quadruped_control`` adds to a PD tracking of z = 0.24 m,
-vx = 0.26 m/s and a level body, and turns into joint torques (trot, force QP, swing PD). One
-``step`` is a 5 ms (200 Hz) control step with ``substeps`` physics steps. The controller's
-disturbance-observer compensation (3,) is carried in ``info["comp"]`` (zero at reset).
+vx = 0.26 m/s and a level body, and turns into joint torques (trot, force QP, swing PD). The
+controller runs at the paper's 200 Hz (5 ms, ``substeps`` physics steps each); the policy acts at
+50 Hz: one ``step`` holds the action for ``action_repeat`` = 4 controller steps (ours, not the
+paper's: at 200 Hz the 0.99-discounted horizon was 0.5 s of a 15-s task and AutoSafe did not
+learn; docs/environments.md). The controller's disturbance-observer compensation (3,) is carried
+in ``info["comp"]`` (zero at reset).
 
 Task: walk to pick-up zone A, then to drop-off zone B (the package attaches when the trunk is
 within ``zone_radius`` of A in x-y, detaches within ``zone_radius`` of B; after delivery the goal
@@ -28,7 +31,7 @@ Safety (``lmi.models.quadruped``): ``0.16 <= z <= 0.8`` m and ``-0.1 <= vx <= 0.
 
 from __future__ import annotations
 
-from typing import ClassVar
+from typing import ClassVar, NamedTuple
 
 import jax
 import jax.numpy as jnp
@@ -52,7 +55,8 @@ BLOCK_CELLS = 2  # heightfield cells per block side (0.1 m cells, 0.2 m blocks)
 
 @struct.dataclass
 class QuadrupedParams:
-    """Task constants (vmappable except the static ``substeps`` and ``episode_length``).
+    """Task constants (vmappable except the static ``substeps``, ``action_repeat`` and
+    ``episode_length``).
 
     Attributes:
       control: the low-level controller's ``ControlParams`` (reference, gait, gains).
@@ -62,8 +66,10 @@ class QuadrupedParams:
       w_d, w_h, w_z, r_pickup, r_delivery: reward weights (App. D.2.4).
       init_noise: half-width of the uniform noise on every envelope coordinate at reset,
         relative to the envelope's half-extent in that coordinate.
-      dt: s, control period. substeps: physics steps per control step.
-      episode_length: control steps per episode (15 s).
+      dt: s, the low-level controller's period (200 Hz). substeps: physics steps per
+        controller step. action_repeat: controller steps per policy step (a 20 ms, 50 Hz
+        policy period; the envelope is discretised at that period).
+      episode_length: policy steps per episode (15 s).
     """
 
     control: qc.ControlParams = qc.ControlParams()
@@ -78,9 +84,10 @@ class QuadrupedParams:
     r_pickup: float = 2.5
     r_delivery: float = 50.0
     init_noise: float = 0.1
-    dt: float = qm.DT
+    dt: float = qm.CONTROL_DT
     substeps: int = struct.field(pytree_node=False, default=2)
-    episode_length: int = struct.field(pytree_node=False, default=3000)
+    action_repeat: int = struct.field(pytree_node=False, default=qm.ACTION_REPEAT)
+    episode_length: int = struct.field(pytree_node=False, default=750)
 
 
 def terrain(rng: jax.Array, params: QuadrupedParams) -> jax.Array:
@@ -177,6 +184,23 @@ def observe(body: qc.BodyState, e: jax.Array, phase: jax.Array, params) -> jax.A
     ).astype(jnp.float32)
 
 
+class ControlCarry(NamedTuple):
+    """What one controller step of ``Quadruped.step``'s action repeat carries to the next.
+
+    Attributes:
+      data: the MJX state. comp: (3,) disturbance-observer compensation. phase: () task phase.
+      reward: () reward summed over the repeat so far. violated: () 1.0 once a step violated
+      (the rest of the repeat holds that state). hfield: (nrow * ncol,) this episode's terrain.
+    """
+
+    data: mjx.Data
+    comp: jax.Array
+    phase: jax.Array
+    reward: jax.Array
+    violated: jax.Array
+    hfield: jax.Array
+
+
 class Quadruped(SafeEnv):
     """Quadruped package delivery on random block terrain (see the module docstring)."""
 
@@ -212,6 +236,11 @@ class Quadruped(SafeEnv):
     @property
     def observation_size(self) -> int:
         return 25
+
+    @property
+    def policy_period(self) -> float:
+        """s of simulated time per ``step`` (the controller period times the action repeat)."""
+        return float(self.params.dt) * self.params.action_repeat
 
     @property
     def action_size(self) -> int:
@@ -262,19 +291,16 @@ class Quadruped(SafeEnv):
         e0 = jax.random.uniform(noise_rng, (9,), minval=-1.0, maxval=1.0) * half
         return self.reset_at(terrain_rng, e0, params)
 
-    def step(
-        self, state: EnvState, action: jax.Array, params: QuadrupedParams | None = None
-    ) -> EnvState:
-        """One 5 ms control step under desired acceleration action (6,) (clipped)."""
-        params = self.params if params is None else params
-        a = jnp.clip(action.astype(jnp.float32), self.action_low, self.action_high)
-        data = state.pipeline_state
+    def control_step(
+        self, carry: ControlCarry, action: jax.Array, t: jax.Array, params: QuadrupedParams
+    ) -> ControlCarry:
+        """One 5 ms step of the low-level controller and ``substeps`` physics steps under the
+        clipped action (6,) at time t (s); a carry that has violated comes back unchanged."""
+        data = carry.data
         body = qc.body_state(data.qpos, data.qvel)
-        t = state.steps.astype(jnp.float32) * params.dt
         heading = qc.rot_z(body.euler[2])
-        comp = state.info["comp"]
-        cmd, diag = qc.control(body, a, t, data.qfrc_bias[6:], params.control, comp)
-        mx = self.mx.replace(hfield_data=state.info["hfield"])
+        cmd, diag = qc.control(body, action, t, data.qfrc_bias[6:], params.control, carry.comp)
+        mx = self.mx.replace(hfield_data=carry.hfield)
 
         def substep(_: int, d: mjx.Data) -> mjx.Data:
             b = qc.body_state(d.qpos, d.qvel)
@@ -283,29 +309,67 @@ class Quadruped(SafeEnv):
         data = jax.lax.fori_loop(0, params.substeps, substep, data)
         body_before, body = body, qc.body_state(data.qpos, data.qvel)
         comp = qc.update_compensation(
-            comp,
+            carry.comp,
             diag["acc_heading"],
             heading.T @ body_before.vel,
             heading.T @ body.vel,
             params.dt,
             params.control,
         )
-        e = envelope_coords(body)
-        phase = state.info["phase"]
-        goal = current_goal(phase, params)
+        goal = current_goal(carry.phase, params)
         near = jnp.linalg.norm(goal[:2] - body.pos[:2]) < params.zone_radius
-        picked = (near & (phase < 0.5)).astype(jnp.float32)
-        delivered = (near & (phase > 0.5) & (phase < 1.5)).astype(jnp.float32)
+        picked = (near & (carry.phase < 0.5)).astype(jnp.float32)
+        delivered = (near & (carry.phase > 0.5) & (carry.phase < 1.5)).astype(jnp.float32)
         reward = task_reward(body, goal, picked, delivered, params)
-        phase = phase + picked + delivered
         broken = ~jnp.all(jnp.isfinite(data.qpos)) | ~jnp.all(jnp.isfinite(data.qvel))
-        violated = jnp.maximum(violation(self._rows, self._rhs, e), broken.astype(jnp.float32))
-        obs = observe(body, e, phase, params)
-        info = {**state.info, "phase": phase, "comp": comp}
-        return transition(state, data, obs, e, reward, violated, params.episode_length, info)
+        violated = jnp.maximum(
+            violation(self._rows, self._rhs, envelope_coords(body)), broken.astype(jnp.float32)
+        )
+        stepped = ControlCarry(
+            data,
+            comp,
+            carry.phase + picked + delivered,
+            carry.reward + reward,
+            violated,
+            carry.hfield,
+        )
+        held = carry.violated > 0.5
+        return jax.tree.map(lambda old, new: jnp.where(held, old, new), carry, stepped)
+
+    def step(
+        self, state: EnvState, action: jax.Array, params: QuadrupedParams | None = None
+    ) -> EnvState:
+        """One policy step (20 ms): the clipped action (6,) held for ``action_repeat`` controller
+        steps; the reward is their sum, and a violation in any of them ends the episode there."""
+        params = self.params if params is None else params
+        a = jnp.clip(action.astype(jnp.float32), self.action_low, self.action_high)
+        zero = jnp.zeros((), jnp.float32)
+        start = ControlCarry(
+            state.pipeline_state,
+            state.info["comp"],
+            state.info["phase"],
+            zero,
+            zero,
+            state.info["hfield"],
+        )
+        first = state.steps * params.action_repeat
+
+        def repeat(j: int, carry: ControlCarry) -> ControlCarry:
+            t = (first + j).astype(jnp.float32) * params.dt
+            return self.control_step(carry, a, t, params)
+
+        carry = jax.lax.fori_loop(0, params.action_repeat, repeat, start)
+        body = qc.body_state(carry.data.qpos, carry.data.qvel)
+        e = envelope_coords(body)
+        obs = observe(body, e, carry.phase, params)
+        info = {**state.info, "phase": carry.phase, "comp": carry.comp}
+        return transition(
+            state, carry.data, obs, e, carry.reward, carry.violated, params.episode_length, info
+        )
 
 
 __all__ = [
+    "ControlCarry",
     "Quadruped",
     "QuadrupedParams",
     "current_goal",

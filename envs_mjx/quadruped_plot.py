@@ -37,7 +37,8 @@ def navigator_action(state, gain: jax.Array, params) -> jax.Array:
 
 
 def rollout(seed: int = 0):
-    """x-y path (T, 2), phases (T,), violations (T,) and the heightfield (nrow, ncol) in m."""
+    """x-y path (T, 2), phases (T,), violations (T,), rewards (T,) and the heightfield
+    (nrow, ncol) in m of one episode under the navigator."""
     from envs_mjx import make
     from lmi.envelope import load_envelope
 
@@ -50,14 +51,14 @@ def rollout(seed: int = 0):
 
         def body(s, _):
             nxt = env.step(s, navigator_action(s, gain, params))
-            return nxt, (nxt.obs[0:2], nxt.info["phase"], nxt.violation)
+            return nxt, (nxt.obs[0:2], nxt.info["phase"], nxt.violation, nxt.reward)
 
         _, out = jax.lax.scan(body, state, None, length=env.episode_length)
         return state.info["hfield"], out
 
-    hfield, (xy, phase, viol) = jax.jit(run)(jax.random.PRNGKey(seed))
+    hfield, (xy, phase, viol, reward) = jax.jit(run)(jax.random.PRNGKey(seed))
     heights = (np.asarray(hfield).reshape(HFIELD_NROW, HFIELD_NCOL) - 0.5) * HFIELD_ELEVATION
-    return np.asarray(xy), np.asarray(phase), np.asarray(viol), heights, params
+    return np.asarray(xy), np.asarray(phase), np.asarray(viol), np.asarray(reward), heights, params
 
 
 def main(argv: list[str] | None = None) -> None:
@@ -70,7 +71,7 @@ def main(argv: list[str] | None = None) -> None:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    xy, phase, viol, heights, params = rollout(args.seed)
+    xy, phase, viol, reward, heights, params = rollout(args.seed)
     extent = (
         HFIELD_CENTRE[0] - HFIELD_SIZE[0],
         HFIELD_CENTRE[0] + HFIELD_SIZE[0],
@@ -96,7 +97,10 @@ def main(argv: list[str] | None = None) -> None:
     from lmi.envelope import atomic_write
 
     atomic_write(Path(args.out), lambda f: fig.savefig(f, format="png", dpi=120))
-    print(f"saved {args.out}; final phase {int(phase[-1])}, violations {int(viol.sum())}")
+    print(
+        f"saved {args.out}; final phase {int(phase[-1])}, violations {int(viol.sum())}, "
+        f"return {reward.sum():.1f}"
+    )
 
 
 if __name__ == "__main__":

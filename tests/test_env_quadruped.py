@@ -49,7 +49,7 @@ def _rollout_fn(env: Quadruped, length: int):
 
 @pytest.fixture(scope="module")
 def long_rollout(env):
-    return _rollout_fn(env, int(LONG / env.params.dt))
+    return _rollout_fn(env, round(LONG / env.policy_period))
 
 
 def _stand_params() -> QuadrupedParams:
@@ -106,7 +106,7 @@ def _check_walk(rollout, terrain_height):
     )
     assert viol.max() == 0.0, "left the height / speed constraints"
     assert np.all(np.abs(mean_vx - qm.VX_STAR) < WALK_TOL), mean_vx
-    assert np.all(pos[:, -1, 0] > 0.5 * qm.VX_STAR * vx.shape[1] * 0.005)
+    assert np.all(pos[:, -1, 0] > 0.5 * qm.VX_STAR * vx.shape[1] * qm.DT)
     assert np.all(z > qm.Z_MIN + 0.04) and np.all(z < qm.Z_MAX)
 
 
@@ -307,7 +307,7 @@ def _check_envelope_gain(rollout):
 
 
 def test_envelope_gain_closed_loop_30s(long_rollout):
-    """Longer than one 3000-step (15 s) episode."""
+    """Longer than one 750-step (15 s) episode; ``K e`` held over each 20-ms policy step."""
     _check_envelope_gain(long_rollout)
 
 
@@ -372,3 +372,49 @@ def test_navigator_turns_towards_the_current_goal(env, batch_step):
     bearing = np.arctan2(rel[1], rel[0]) - float(state.obs[5])
     np.testing.assert_allclose(action[:5], base[:5], atol=1e-6)
     np.testing.assert_allclose(action[5], base[5] + 10.0 * np.clip(bearing, -0.5, 0.5), atol=1e-5)
+
+
+def _repeat_vs_single(env, e0, repeat):
+    """One policy step of ``repeat`` controller steps, and ``repeat`` single controller steps
+    under the same action from the same start (same terrain)."""
+    action = jnp.asarray([0.5, -0.3, 0.2, 1.0, -1.0, 2.0], jnp.float32)
+    held = env.params.replace(action_repeat=repeat)
+    single = env.params.replace(action_repeat=1, episode_length=env.params.episode_length * repeat)
+    start = env.reset_at(jax.random.PRNGKey(4), jnp.asarray(e0, jnp.float32), held)
+    one = jax.jit(env.step, static_argnums=2)(start, action, held)
+    step1 = jax.jit(env.step, static_argnums=2)
+    state, rewards = start, []
+    for _ in range(repeat):
+        state = step1(state, action, single)
+        rewards.append(float(state.reward))
+    return one, state, rewards
+
+
+def test_action_repeat_equals_controller_steps_under_a_held_action(env):
+    """A 50-Hz policy step is ``action_repeat`` 200-Hz controller steps with the action held:
+    the same physics and controller state, the reward summed, one step counted."""
+    one, many, rewards = _repeat_vs_single(env, np.zeros(9), env.params.action_repeat)
+    _, fewer, _ = _repeat_vs_single(env, np.zeros(9), env.params.action_repeat - 1)
+    assert env.params.action_repeat == qm.ACTION_REPEAT == 4
+    assert abs(env.policy_period - qm.DT) < 1e-9 and abs(qm.DT - 0.02) < 1e-9
+    # The programs differ (one loop, four calls), so contacts amplify float rounding in the
+    # joints to ~1e-4 rad; one controller step fewer is two orders of magnitude further off.
+    q_one, q_many = np.asarray(one.pipeline_state.qpos), np.asarray(many.pipeline_state.qpos)
+    gap = np.abs(q_one - q_many).max()
+    assert gap < 0.01 * np.abs(np.asarray(fewer.pipeline_state.qpos) - q_many).max(), gap
+    np.testing.assert_allclose(q_one[:7], q_many[:7], atol=1e-5)  # trunk pose
+    np.testing.assert_allclose(one.obs, many.obs, atol=1e-3)
+    np.testing.assert_allclose(float(one.reward), sum(rewards), rtol=1e-5)
+    assert int(one.steps) == 1 and int(many.steps) == env.params.action_repeat
+
+
+def test_violation_inside_the_repeat_ends_the_step_there(env):
+    """Starting below the height floor, the first controller step violates: the policy step
+    returns that state and that step's reward, not three more controller steps."""
+    e0 = np.zeros(9, np.float32)
+    e0[0] = qm.Z_MIN - qm.Z_STAR - 0.02
+    one, _, rewards = _repeat_vs_single(env, e0, env.params.action_repeat)
+    _, first, _ = _repeat_vs_single(env, e0, 1)
+    assert float(one.violation) == 1.0 and float(one.done) == 1.0
+    np.testing.assert_allclose(one.pipeline_state.qpos, first.pipeline_state.qpos, atol=1e-6)
+    np.testing.assert_allclose(float(one.reward), rewards[0], rtol=1e-6)

@@ -16,7 +16,8 @@ turns, and no safety constraint depends on them.
 Model: ``dz = vz``, ``d(roll, pitch) = (wx, wy)``, ``dv = u_lin + pd_lin(e)``,
 ``dw = u_ang + pd_ang(e)`` with the controller's PD gains folded into ``A`` (a double
 integrator closed by the controller's reference tracking), zero-order-hold discretised at the
-200 Hz control period.
+policy period ``DT``: the policy acts at 50 Hz and its action is held for ``ACTION_REPEAT``
+steps of the 200 Hz low-level controller (``CONTROL_DT``), whose PD tracking the model folds in.
 
 Safety rows (the first ``SAFETY_ROWS``): ``Z_MIN <= z <= Z_MAX`` (the paper's 0.16 and 0.8 m;
 this robot's nominal height equals the paper's 0.24 m, so no scaling) and the forward-velocity
@@ -38,7 +39,9 @@ Z_MIN = 0.16  # m
 Z_MAX = 0.8  # m
 X_DOT_MIN = -0.1  # m/s
 X_DOT_MAX = 0.6  # m/s
-DT = 0.005  # s, 200 Hz
+CONTROL_DT = 0.005  # s, the low-level controller's period (the paper's 200 Hz loop)
+ACTION_REPEAT = 4  # controller steps per policy action (ours: see docs/environments.md)
+DT = CONTROL_DT * ACTION_REPEAT  # s, the policy period (50 Hz) the model is discretised at
 
 # The controller's reference-tracking gains (kept equal to envs_mjx.quadruped_control).
 KV_X = 10.0
@@ -58,7 +61,7 @@ RATE_BOUND = (1.5, 1.5, 1.0)  # rad/s
 ACC_LIMIT = (2.0, 2.0, 3.0, 10.0, 10.0, 10.0)
 
 SHRINK = 0.9
-DECAY_RATE = 0.001  # per control step
+DECAY_RATE = 0.004  # per 20-ms policy step: V decays by about 18 %/s
 SAFETY_ROWS = 4
 STATE_NAMES = ("z", "roll", "pitch", "vx", "vy", "vz", "wx", "wy", "wz")
 ACTION_NAMES = ("ax", "ay", "az", "alpha_x", "alpha_y", "alpha_z")
