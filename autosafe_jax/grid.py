@@ -21,6 +21,7 @@ does (``tests/test_grid.py`` measures it).
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import sys
 import time
@@ -35,6 +36,7 @@ import orbax.checkpoint as ocp
 
 from autosafe_jax.config import TrainConfig
 from autosafe_jax.methods import get_method, grid_key, stack_methods
+from autosafe_jax.runlock import writer_lock
 from autosafe_jax.runner import (
     InChunkProgress,
     SeedParallel,
@@ -47,6 +49,7 @@ from autosafe_jax.runner import (
     seed_keys,
     write_done,
 )
+from autosafe_jax.stop import RunInterrupted, stopped_text, uninterrupted
 from autosafe_jax.train import TrainState, make_train
 
 
@@ -262,9 +265,22 @@ def run_grid(
     member's metric rows. ``max_chunks`` and ``later_seed_steps`` as in ``runner.run``."""
     run_dirs = [Path(d) for d in run_dirs]
     log = log or (lambda line: print(line, file=sys.stderr, flush=True))
-    for config, run_dir in zip(configs, run_dirs, strict=True):
-        run_dir.mkdir(parents=True, exist_ok=True)
-        check_config(config, run_dir)
+    with contextlib.ExitStack() as locks:
+        for config, run_dir in zip(configs, run_dirs, strict=True):
+            run_dir.mkdir(parents=True, exist_ok=True)
+            locks.enter_context(writer_lock(run_dir))
+            check_config(config, run_dir)
+        return train_grid(configs, run_dirs, log, max_chunks, later_seed_steps)
+
+
+def train_grid(
+    configs: list[TrainConfig],
+    run_dirs: list[Path],
+    log: Callable[[str], None],
+    max_chunks: int | None,
+    later_seed_steps: int,
+) -> list[list[dict]]:
+    """``run_grid``'s training, under every member's writer lock (configs already checked)."""
     parallel = GridParallel(configs)
     base, name = configs[0], parallel.stacked.name
     label = f"[{base.task}/{name}]"
@@ -280,24 +296,33 @@ def run_grid(
     progress.start(first_chunk * base.chunk_steps)
     chunk_s: list[float] = []
     last = last_chunk(base, first_chunk, max_chunks)
-    for chunk in range(first_chunk, last):
-        start = time.perf_counter()
-        state, metrics = program(state, progress)
-        metrics = jax.device_get(metrics)
-        chunk_s.append(time.perf_counter() - start)
-        rate = parallel.runs * base.chunk_steps / chunk_s[-1]
-        for m, (config, run_dir) in enumerate(zip(configs, run_dirs, strict=True)):
-            rows = record_chunk(
-                config,
-                run_dir,
-                managers[m],
-                chunk,
-                parallel.member_state(state, m),
-                member_metrics(parallel, metrics, m),
-                histories[m],
-                config.seeds,
-            )
-            log(progress_line(config, rows, rate, later_seed_steps, program=shown))
+    chunk = first_chunk
+    try:
+        for chunk in range(first_chunk, last):
+            start = time.perf_counter()
+            state, metrics = program(state, progress)
+            metrics = jax.device_get(metrics)
+            chunk_s.append(time.perf_counter() - start)
+            rate = parallel.runs * base.chunk_steps / chunk_s[-1]
+            with uninterrupted():  # every member keeps the chunk, or none does
+                for m, (config, run_dir) in enumerate(zip(configs, run_dirs, strict=True)):
+                    rows = record_chunk(
+                        config,
+                        run_dir,
+                        managers[m],
+                        chunk,
+                        parallel.member_state(state, m),
+                        member_metrics(parallel, metrics, m),
+                        histories[m],
+                        config.seeds,
+                    )
+                    log(progress_line(config, rows, rate, later_seed_steps, program=shown))
+    except RunInterrupted as stop:
+        saved = managers[-1].latest_step()
+        for manager in managers:
+            manager.close()
+        where = stopped_text(label, stop.signum, chunk, base.chunk_steps, saved)
+        raise RunInterrupted(stop.signum, where) from None
     if last == base.num_chunks:
         steps = parallel.runs * base.chunk_steps
         for run_dir in run_dirs:

@@ -96,14 +96,17 @@ class LoadedPolicy:
 def load_policy(run_dir: str | Path, seed_index: int = 0) -> LoadedPolicy:
     """Load the latest checkpointed policy of ``run_dir`` for seed ``seed_index``.
 
-    Errors name the problem: no run there, no checkpoint yet, a seed index out of range, or a
-    checkpoint whose shapes do not match the run's config.
+    Errors name the problem: no run there, a damaged config, no checkpoint yet, a seed index out
+    of range, a checkpoint of another task or method, or one whose shapes do not match.
     """
     run_dir = Path(run_dir)
     config_path = run_dir / "config.json"
     if not config_path.exists():
         raise FileNotFoundError(f"{run_dir} is not a run directory (no config.json)")
-    config = TrainConfig.from_dict(json.loads(config_path.read_text()))
+    try:
+        config = TrainConfig.from_dict(json.loads(config_path.read_text()))
+    except (ValueError, TypeError, KeyError) as error:
+        raise ValueError(f"{config_path} is damaged ({error}); cannot tell what ran") from None
     if not 0 <= seed_index < config.seeds:
         raise ValueError(f"seed_index {seed_index} out of range: the run has {config.seeds} seeds")
     method = get_method(config.method)
@@ -118,6 +121,15 @@ def load_policy(run_dir: str | Path, seed_index: int = 0) -> LoadedPolicy:
     # The checkpoint stores every (padded) seed; the metadata says how many.
     meta = manager.restore(step, args=ocp.args.Composite(meta=ocp.args.JsonRestore()))["meta"]
     padded = int(meta["padded_seeds"])
+    saved = meta.get("config", {})
+    theirs = (saved.get("task", config.task), saved.get("method", config.method))
+    if theirs != (config.task, config.method):
+        manager.close()
+        raise ValueError(
+            f"{run_dir}: config.json describes a {config.task}/{config.method} run, but "
+            f"checkpoint {step} holds a {theirs[0]}/{theirs[1]} run; the run directory mixes "
+            "two runs' files"
+        )
     # Read onto this process's first device: the checkpoint's own sharding names the devices
     # of the process that saved it (a sweep's 2 host devices; a notebook has 1).
     here = jax.sharding.SingleDeviceSharding(jax.local_devices()[0])

@@ -30,12 +30,18 @@ import orbax.checkpoint as ocp
 from jax.sharding import Mesh, NamedSharding, PartitionSpec
 
 from autosafe_jax.config import TrainConfig
+from autosafe_jax.runlock import writer_lock
+from autosafe_jax.stop import RunInterrupted, stopped_text, uninterrupted
 from autosafe_jax.train import NAN_QUANTITIES, Trainer, TrainState, make_train
 from lmi.envelope import atomic_write
 
 
 class ConfigMismatchError(ValueError):
     """Resuming a run directory with a different configuration."""
+
+
+class DamagedFileError(ValueError):
+    """A run file that cannot be parsed; the message names the file and what to do."""
 
 
 class TrainingDivergedError(RuntimeError):
@@ -362,7 +368,14 @@ def check_config(config: TrainConfig, run_dir: Path) -> None:
     """Write ``config.json`` for a new run; for an existing one, refuse a different config."""
     path = run_dir / "config.json"
     if path.exists():
-        stored = TrainConfig.from_dict(json.loads(path.read_text()))
+        try:
+            stored = TrainConfig.from_dict(json.loads(path.read_text()))
+        except (ValueError, TypeError, KeyError) as error:  # JSONDecodeError is a ValueError
+            raise DamagedFileError(
+                f"{path} is damaged ({error}); it records the configuration this run was "
+                "started with: delete it to continue the run under the requested configuration, "
+                "or delete the run directory to start over"
+            ) from None
         diff = stored.differences(config)
         if diff:
             details = ", ".join(
@@ -393,11 +406,24 @@ def run(
     run_dir = Path(run_dir)
     log = log or (lambda line: print(line, file=sys.stderr, flush=True))
     run_dir.mkdir(parents=True, exist_ok=True)
+    with writer_lock(run_dir):
+        return train_run(config, run_dir, log, max_chunks, later_seed_steps)
+
+
+def train_run(
+    config: TrainConfig,
+    run_dir: Path,
+    log: Callable[[str], None],
+    max_chunks: int | None,
+    later_seed_steps: int,
+) -> list[dict]:
+    """``run``'s work, under the run directory's writer lock: check or write the config, skip a
+    finished run, else train chunk by chunk from the latest checkpoint."""
     check_config(config, run_dir)
     done_path = run_dir / "done.json"
     if done_path.exists():
         log(f"[{config.task}/{config.method}] already finished in {run_dir}; skipping")
-        return read_metrics(run_dir)
+        return finished_metrics(run_dir, log)
 
     parallel = SeedParallel(make_train(config))
     manager = _manager(run_dir)
@@ -411,16 +437,23 @@ def run(
     progress.start(first_chunk * config.chunk_steps)
     chunk_s: list[float] = []
     last = last_chunk(config, first_chunk, max_chunks)
-    for chunk in range(first_chunk, last):
-        start = time.perf_counter()
-        state, metrics = compiled(state, progress)
-        metrics = jax.device_get(metrics)
-        chunk_s.append(time.perf_counter() - start)
-        rows = record_chunk(
-            config, run_dir, manager, chunk, state, metrics, history, parallel.padded
-        )
-        rate = config.seeds * config.chunk_steps / chunk_s[-1]
-        log(progress_line(config, rows, rate, later_seed_steps))
+    chunk = first_chunk
+    try:
+        for chunk in range(first_chunk, last):
+            start = time.perf_counter()
+            state, metrics = compiled(state, progress)
+            metrics = jax.device_get(metrics)
+            chunk_s.append(time.perf_counter() - start)
+            rows = record_chunk(
+                config, run_dir, manager, chunk, state, metrics, history, parallel.padded
+            )
+            rate = config.seeds * config.chunk_steps / chunk_s[-1]
+            log(progress_line(config, rows, rate, later_seed_steps))
+    except RunInterrupted as stop:
+        label = f"[{config.task}/{config.method}]"
+        where = stopped_text(label, stop.signum, chunk, config.chunk_steps, manager.latest_step())
+        manager.close()
+        raise RunInterrupted(stop.signum, where) from None
     if last == config.num_chunks:
         steps = config.seeds * config.chunk_steps
         write_done(done_path, compile_s, chunk_s, steps, parallel.num_devices)
@@ -476,9 +509,10 @@ def record_chunk(
     """
     check_finite(config, metrics, run_dir)
     rows = metrics_rows(config, chunk, metrics)
-    history.extend(rows)
-    save_chunk(manager, chunk, state, history, config, padded)
-    write_atomic(run_dir / "metrics.jsonl", "".join(json.dumps(r) + "\n" for r in history))
+    with uninterrupted():  # a stop signal waits until the chunk is kept
+        history.extend(rows)
+        save_chunk(manager, chunk, state, history, config, padded)
+        write_atomic(run_dir / "metrics.jsonl", "".join(json.dumps(r) + "\n" for r in history))
     return rows
 
 
@@ -534,8 +568,38 @@ def write_done(
 
 
 def read_metrics(run_dir: str | Path) -> list[dict]:
-    """The metric rows of a run directory (empty if none were written yet)."""
+    """The metric rows of a run directory (empty if none were written yet); a line that does
+    not parse raises ``DamagedFileError`` naming the file and the line."""
     path = Path(run_dir) / "metrics.jsonl"
     if not path.exists():
         return []
-    return [json.loads(line) for line in path.read_text().splitlines() if line.strip()]
+    rows = []
+    for number, line in enumerate(path.read_text(errors="replace").splitlines(), 1):
+        if not line.strip():
+            continue
+        try:
+            rows.append(json.loads(line))
+        except ValueError as error:
+            raise DamagedFileError(
+                f"{path} line {number} is damaged ({error}); a sweep rebuilds the file from the "
+                "run's latest checkpoint when it is started again"
+            ) from None
+    return rows
+
+
+def finished_metrics(run_dir: Path, log: Callable[[str], None]) -> list[dict]:
+    """A finished run's metric rows; if ``metrics.jsonl`` is damaged, they are rebuilt from the
+    latest checkpoint's metadata (which holds the whole history) and the file is rewritten."""
+    try:
+        return read_metrics(run_dir)
+    except DamagedFileError as error:
+        manager = _manager(run_dir)
+        latest = manager.latest_step()
+        if latest is None:
+            raise
+        meta = manager.restore(latest, args=ocp.args.Composite(meta=ocp.args.JsonRestore()))
+        manager.close()
+        history = meta["meta"]["history"]
+        write_atomic(run_dir / "metrics.jsonl", "".join(json.dumps(r) + "\n" for r in history))
+        log(f"{error}; rebuilt it from checkpoint {latest} ({len(history)} rows)")
+        return history

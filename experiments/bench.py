@@ -102,6 +102,32 @@ def time_chunks(compiled: Any, state: Any, chunks: int, seed_steps: int) -> list
     return times
 
 
+def time_split_chunks(
+    program: Any, state: Any, chunks: int, seed_steps: int
+) -> tuple[list[float], list[float]]:
+    """Seconds of each of ``chunks`` consecutive segmented chunks (``runner.SegmentedChunk``)
+    from ``state``, and of each one's closing ``finish`` (the evaluation and the metrics)."""
+    import jax
+
+    times, finish_times = [], []
+    for i in range(chunks):
+        start = time.perf_counter()
+        sums = program.zero_sums(state.step)
+        for _ in range(program.segments):
+            state, sums = program.segment(state, sums)
+        jax.block_until_ready((state, sums))
+        trained = time.perf_counter()
+        state, metrics = program.finish(state, sums)
+        jax.block_until_ready((state, metrics))
+        times.append(time.perf_counter() - start)
+        finish_times.append(time.perf_counter() - trained)
+        log(
+            f"  chunk {i + 1}/{chunks}: {times[-1]:.2f} s ({seed_steps / times[-1]:.0f} "
+            f"seed-steps/s), of which the evaluation {finish_times[-1]:.2f} s"
+        )
+    return times, finish_times
+
+
 def train_point(spec: dict[str, Any]) -> dict[str, Any]:
     """Compile and time the training chunk for one (task, method, seeds, buffer) point."""
     import jax
@@ -123,16 +149,26 @@ def train_point(spec: dict[str, Any]) -> dict[str, Any]:
     parallel = SeedParallel(make_train(config))
     state = jax.block_until_ready(parallel.initial_state())
     state_bytes = sum(leaf.nbytes for leaf in jax.tree.leaves(state))
-    compiled, compile_s = parallel.compile(state)
+    split = bool(spec.get("split_eval"))
+    compiled, compile_s = (parallel.compile_segmented if split else parallel.compile)(state)
     log(
         f"{config.task}/{config.method} seeds={config.seeds} buffer={config.buffer_size}: "
         f"compiled in {compile_s:.1f} s on {parallel.num_devices} device(s)"
     )
-    times = time_chunks(compiled, state, chunks, config.seeds * chunk)
+    extra: dict[str, Any] = {}
+    if split:
+        times, finish = time_split_chunks(compiled, state, chunks, config.seeds * chunk)
+        extra["eval_s"] = finish[spec["warm_chunks"] :]
+        compiled = compiled.segment  # the memory stats below: the training segment
+    else:
+        times = time_chunks(compiled, state, chunks, config.seeds * chunk)
     timed = times[spec["warm_chunks"] :]
     chunk_s = statistics.median(timed)
+    if split:
+        extra["eval_share"] = statistics.median(extra["eval_s"]) / chunk_s
     return {
         **spec,
+        **extra,
         "buffer_size": config.buffer_size,
         "devices": parallel.num_devices,
         "padded_seeds": parallel.padded,
@@ -614,12 +650,19 @@ def quadruped_report(section: dict[str, Any], flops: float | None, peak: dict | 
         for p in section["env_step"]
     ]
     lines = [
-        "\nquadruped step alone (controller QP + 2 MJX substeps, 1 device):",
+        "\nquadruped step alone (one 20-ms policy step: 4 x (controller QP + 2 MJX substeps), "
+        "1 device):",
         format_table(["environments", "compile s", "env-steps/s"], rows),
         f"\nquadruped training loop (chunk {section['train'][0].get('chunk_steps')} steps):",
         format_table(TRAIN_HEADERS, train_rows(section["train"], flops, peak)),
     ]
     for p in section["train"]:
+        if p.get("eval_share") is not None:
+            episodes = p.get("eval_episodes", paper_config(p["task"]).eval_episodes)
+            lines.append(
+                f"{p['seeds']} seed(s): the closing evaluation ({episodes} "
+                f"episodes) takes {100 * p['eval_share']:.0f}% of a chunk"
+            )
         hours = paper_budget_hours(p, 1)
         if hours is not None:
             lines.append(
@@ -757,7 +800,7 @@ def run_sections(args: argparse.Namespace) -> dict[str, Any]:
         counts = sorted({1, max(parse_ints(args.seeds))})
         steps = dict(kind="env_step", task="quadruped", steps=args.env_steps)
         log("quadruped step alone")
-        chunk = dict(chunk_steps=args.quadruped_chunk_steps)
+        chunk = dict(chunk_steps=args.quadruped_chunk_steps, split_eval=True)
         if args.quick:
             chunk.update(eval_episodes=1, episode_length=50)
         result["quadruped"] = {

@@ -11,7 +11,8 @@ checkpoint, so a long sweep can be completed after any interruption. Results liv
 from __future__ import annotations
 
 import argparse
-import json
+import os
+import shlex
 import sys
 import time
 from pathlib import Path
@@ -39,10 +40,19 @@ def use_cpu_devices(count: int) -> None:
 
 
 def parse_methods(text: str | None) -> list[str]:
-    """Comma-separated method names (default: the paper's set); unknown names are an error."""
+    """Comma-separated method names (default: the paper's set); unknown, empty or repeated
+    names are an error."""
     if not text:
         return list(PAPER_METHODS)
-    names = [m.strip() for m in text.split(",") if m.strip()]
+    names = [m.strip() for m in text.split(",")]
+    if "" in names:
+        raise SystemExit(
+            f"error: --methods {text!r} has an empty entry (number {names.index('') + 1}); "
+            "expected comma-separated method names"
+        )
+    twice = sorted({m for m in names if names.count(m) > 1})
+    if twice:
+        raise SystemExit(f"error: --methods {text!r} names {', '.join(twice)} more than once")
     valid = method_names()
     unknown = [m for m in names if m not in valid]
     if unknown:
@@ -110,6 +120,12 @@ def build_parser() -> argparse.ArgumentParser:
     )
     parser.add_argument("--no-plot", action="store_true", help="skip the Figure 4 plot")
     parser.add_argument(
+        "--verbose",
+        action="store_true",
+        help="also show the known-harmless third-party notices the sweep filters out (mujoco's "
+        "missing optional 'warp' backend); the same as AUTOSAFE_VERBOSE=1",
+    )
+    parser.add_argument(
         "--compile-cache",
         default=None,
         help="persistent XLA cache directory (default <out>/.jax_cache): a resumed or repeated "
@@ -137,6 +153,21 @@ def sweep_config(args: argparse.Namespace, method: str) -> TrainConfig:
         raise SystemExit(f"error: {error}") from error
 
 
+def writable_root(out: Path) -> Path:
+    """``out``, created if missing; a one-line error if it cannot be created or written."""
+    try:
+        out.mkdir(parents=True, exist_ok=True)
+        probe = out / f".write-test-{os.getpid()}"
+        probe.write_bytes(b"")
+        probe.unlink()
+    except OSError as error:
+        raise SystemExit(
+            f"error: cannot write the results root --out {str(out)!r}: "
+            f"{error.strerror or error}; expected a writable directory"
+        ) from None
+    return out
+
+
 def warmup_warning(config: TrainConfig) -> str | None:
     """A warning when the run is too short to make a single update (None otherwise)."""
     if config.warmup_steps < config.total_steps:
@@ -151,15 +182,51 @@ def warmup_warning(config: TrainConfig) -> str | None:
 def seed_steps_left(config: TrainConfig, run_dir: Path) -> int:
     """Seed-steps still to train for ``config`` in ``run_dir``: none when it finished, the
     whole budget when it has no metrics yet, else what follows its last recorded chunk."""
+    from autosafe_jax.runner import DamagedFileError, read_metrics
+
     if (run_dir / "done.json").exists():
         return 0
-    metrics = run_dir / "metrics.jsonl"
-    done = 0
-    if metrics.exists():
-        lines = [ln for ln in metrics.read_text().splitlines() if ln.strip()]
-        if lines:
-            done = int(json.loads(lines[-1])["step"])
+    try:
+        rows = read_metrics(run_dir)
+    except DamagedFileError as error:
+        # Only the ETA's count: a resumed run rewrites the file from its checkpoint's history.
+        print(f"{error}; counting its whole budget as still to train", file=sys.stderr)
+        rows = []
+    done = int(rows[-1]["step"]) if rows else 0
     return config.seeds * (config.total_steps - done)
+
+
+def run_programs(
+    programs: list[list[int]],
+    configs: list[TrainConfig],
+    run_dirs: list[Path],
+    left: list[int],
+    argv: list[str],
+) -> int:
+    """Train each program (indices into ``configs``: one method alone, or a grid) in order;
+    0 when all ran, else the exit code of the stop signal (after saying how to resume). Known
+    faults (a second writer, a damaged file, a changed config) end the sweep with one line."""
+    from autosafe_jax.grid import run_grid
+    from autosafe_jax.runlock import RunLockedError
+    from autosafe_jax.runner import ConfigMismatchError, DamagedFileError, run
+    from autosafe_jax.stop import RunInterrupted, stop_on_signals
+
+    with stop_on_signals():
+        for number, members in enumerate(programs):
+            later = sum(left[i] for p in programs[number + 1 :] for i in p)
+            try:
+                if len(members) == 1:
+                    run(configs[members[0]], run_dirs[members[0]], later_seed_steps=later)
+                else:
+                    chosen = [configs[i] for i in members]
+                    run_grid(chosen, [run_dirs[i] for i in members], later_seed_steps=later)
+            except (RunLockedError, DamagedFileError, ConfigMismatchError) as error:
+                raise SystemExit(f"error: {error}") from None
+            except RunInterrupted as stop:
+                command = shlex.join([sys.executable, "-m", "experiments.sweep", *argv])
+                print(f"{stop}\nresume with the same command: {command}", file=sys.stderr)
+                return stop.exit_code
+    return 0
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -170,15 +237,18 @@ def main(argv: list[str] | None = None) -> int:
             f"error: unknown task {args.task!r}; known tasks: {', '.join(TASK_DEFAULTS)}"
         )
     methods = parse_methods(args.methods)
+    configs = [sweep_config(args, method) for method in methods]  # all checked before any runs
+    out = writable_root(Path(args.out))
+    if args.verbose:
+        os.environ["AUTOSAFE_VERBOSE"] = "1"  # read when envs_mjx is first imported, below
     use_cpu_devices(args.devices)
-    from autosafe_jax.grid import group_runs, run_grid
-    from autosafe_jax.runner import enable_compile_cache, run
+    from autosafe_jax.grid import group_runs
+    from autosafe_jax.runner import enable_compile_cache
 
-    out = Path(args.out)
+    argv_used = sys.argv[1:] if argv is None else argv
     if args.compile_cache != "none":
         enable_compile_cache(args.compile_cache or out / ".jax_cache")
     started = time.perf_counter()
-    configs = [sweep_config(args, method) for method in methods]  # all checked before any runs
     left = [seed_steps_left(c, out / args.task / c.method) for c in configs]
     print(
         f"sweep {args.task}: {', '.join(methods)} x {args.seeds} seeds; {sum(left):.3g} "
@@ -202,14 +272,9 @@ def main(argv: list[str] | None = None) -> int:
             "programs: " + "; ".join("+".join(configs[i].method for i in p) for p in programs),
             file=sys.stderr,
         )
-    for number, members in enumerate(programs):
-        later = sum(left[i] for p in programs[number + 1 :] for i in p)
-        if len(members) == 1:
-            (i,) = members
-            run(configs[i], run_dirs[i], later_seed_steps=later)
-        else:
-            chosen = [configs[i] for i in members]
-            run_grid(chosen, [run_dirs[i] for i in members], later_seed_steps=later)
+    code = run_programs(programs, configs, run_dirs, left, argv_used)
+    if code:
+        return code
 
     print(
         f"sweep {args.task}: {', '.join(methods)} x {args.seeds} seeds done in "

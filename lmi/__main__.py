@@ -67,7 +67,7 @@ def _solve(task: str, solver: str, out: str | None) -> int:
 
 
 def _verify(task: str, directory: str | None) -> int:
-    env = load_envelope(task, directory)
+    env = load_envelope(task, directory, check_digest=False)
     model = load_model(task)
     check_matches(env, model)
     margins = verify(env, model)

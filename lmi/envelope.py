@@ -9,6 +9,7 @@ Artifacts live in ``lmi/envelopes/<task>.npz`` (the arrays :func:`load_envelope`
 from __future__ import annotations
 
 import dataclasses
+import hashlib
 import json
 import os
 import tempfile
@@ -171,12 +172,32 @@ def atomic_write(path: Path, write) -> None:
         raise
 
 
+def envelope_digest(env: Envelope) -> str:
+    """SHA-256 (hex) of everything in ``env`` that training uses: every array (as float64
+    bytes, in a fixed order) and the scalar and name fields."""
+    digest = hashlib.sha256()
+    for name in (*_ARRAY_FIELDS, *_OPTIONAL_ARRAY_FIELDS):
+        value = getattr(env, name)
+        if value is not None:
+            array = np.ascontiguousarray(np.asarray(value, np.float64))
+            digest.update(f"{name}{array.shape}".encode())
+            digest.update(array.tobytes())
+    scalars = (env.task, float(env.dt), env.time, float(env.shrink), float(env.decay_rate))
+    digest.update(repr((*scalars, int(env.safety_rows_count))).encode())
+    digest.update(repr((env.state_names, env.action_names)).encode())
+    return digest.hexdigest()
+
+
 def save_envelope(env: Envelope, report: dict, directory: str | os.PathLike | None = None) -> Path:
     """Write ``<task>.npz`` (arrays) and ``<task>.json`` (``report``) atomically.
 
+    A report that holds the solve's ``verification`` gets the artifact's ``digest``: the
+    training loader accepts only an artifact whose digest matches (``load_envelope``).
     Default directory: ``lmi/envelopes/``. Returns the npz path.
     """
     validate_envelope(env)
+    if "verification" in report:
+        report = {**report, "digest": envelope_digest(env)}
     directory = Path(directory) if directory is not None else ENVELOPE_DIR
     directory.mkdir(parents=True, exist_ok=True)
     arrays: dict[str, Any] = {k: np.asarray(getattr(env, k), np.float64) for k in _ARRAY_FIELDS}
@@ -207,12 +228,16 @@ def _missing(task: str, path: Path) -> EnvelopeMissingError:
     )
 
 
-def load_envelope(task: str, directory: str | os.PathLike | None = None) -> Envelope:
+def load_envelope(
+    task: str, directory: str | os.PathLike | None = None, *, check_digest: bool = True
+) -> Envelope:
     """Load and validate ``<directory>/<task>.npz`` (default directory: ``lmi/envelopes/``).
 
     Raises :class:`EnvelopeMissingError` if there is no artifact and :class:`EnvelopeError` if it is
     corrupt, has inconsistent shapes, non-finite entries, or a P that is not symmetric positive
-    definite.
+    definite, or (``check_digest``) if it is not the artifact its solve verified (the digest in
+    ``<task>.json``). ``python -m lmi verify`` loads with ``check_digest=False`` and verifies
+    the mathematics itself.
     """
     directory = Path(directory) if directory is not None else ENVELOPE_DIR
     path = directory / f"{task}.npz"
@@ -245,7 +270,29 @@ def load_envelope(task: str, directory: str | os.PathLike | None = None) -> Enve
     if env.task != task:
         raise EnvelopeError(f"{path}: artifact is for task {env.task!r}, not {task!r}")
     validate_envelope(env, source=str(path))
+    if check_digest:
+        check_verified(env, path)
     return env
+
+
+def check_verified(env: Envelope, path: Path) -> None:
+    """Raise ``EnvelopeError`` unless ``path``'s report records the digest of exactly ``env``
+    (written when ``python -m lmi solve`` verified it)."""
+    report_path = path.with_suffix(".json")
+    try:
+        recorded = json.loads(report_path.read_text()).get("digest")
+    except (OSError, ValueError) as exc:
+        raise EnvelopeError(
+            f"{report_path}: missing or damaged solve report ({exc}); without it {path} cannot "
+            f"be shown verified: re-run `python -m lmi solve {env.task}`"
+        ) from None
+    if recorded != envelope_digest(env):
+        what = "records no digest" if recorded is None else "records another artifact's digest"
+        raise EnvelopeError(
+            f"{path} is not the envelope that was verified: {report_path.name} {what} (an "
+            f"edited, damaged or hand-made artifact); re-run `python -m lmi solve {env.task}`, "
+            "or `python -m lmi verify` to check this one against its model"
+        )
 
 
 def load_report(task: str, directory: str | os.PathLike | None = None) -> dict:

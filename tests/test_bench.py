@@ -80,6 +80,7 @@ def test_quadruped_report_and_paper_budget():
         "seed_steps_per_s": 250.0,
         "peak_rss_mb": 3000.0,
         "chunk_steps": 10_000,
+        "eval_share": 0.234,
     }
     # 5e5 steps x 5 seeds at 250 seed-steps/s: 10^4 s per method.
     assert abs(bench.paper_budget_hours(point, 1) - 1e4 / 3600) < 1e-9
@@ -91,6 +92,22 @@ def test_quadruped_report_and_paper_budget():
     text = bench.quadruped_report(section, None, None)
     assert "5 seed(s) x 5e+05 steps" in text and "900" in text
     assert "2.8 h per method, 19.4 h for the 7 paper methods" in text
+    assert "the closing evaluation (5 episodes) takes 23% of a chunk" in text
+
+
+def test_split_timing_separates_the_evaluation_from_the_segments():
+    """The quadruped's evaluation share: the chunk's time and its ``finish`` part, timed on a
+    real segmented chunk (a tiny cart-pole one)."""
+    from autosafe_jax.config import smoke_config
+    from autosafe_jax.runner import SeedParallel
+    from autosafe_jax.train import make_train
+
+    config = smoke_config(segment_target_steps=50, eval_episodes=2)
+    parallel = SeedParallel(make_train(config))
+    program, _ = parallel.compile_segmented(parallel.initial_state())
+    assert program.segments == 4
+    times, finish = bench.time_split_chunks(program, parallel.initial_state(), 1, 200)
+    assert len(times) == len(finish) == 1 and 0.0 < finish[0] < times[0]
 
 
 def test_grid_programs_and_the_sweep_rate_both_ways():

@@ -109,3 +109,27 @@ def test_wrapper_vmaps(wrapped):
     actions = jnp.broadcast_to(_hold(task), (8, 1))
     out = jax.jit(jax.vmap(wrapper.step))(states, actions)
     assert out.obs.shape == (8, env.observation_size)
+
+
+@pytest.mark.parametrize("verbose", [False, True])
+def test_missing_warp_notices_are_filtered_unless_verbose(verbose):
+    """mujoco.mjx prints two notices about its optional GPU backend on every import; importing
+    envs_mjx (then brax, which imports mjx too) hides exactly those, and AUTOSAFE_VERBOSE shows
+    them."""
+    import importlib.util
+    import os
+    import subprocess
+    import sys
+
+    env = {k: v for k, v in os.environ.items() if k != "AUTOSAFE_VERBOSE"}
+    if verbose:
+        env["AUTOSAFE_VERBOSE"] = "1"
+    script = "import envs_mjx, brax\nprint('imported')\n"
+    done = subprocess.run(
+        [sys.executable, "-c", script], capture_output=True, text=True, env=env, timeout=300
+    )
+    assert done.returncode == 0, done.stderr[-2000:]
+    assert done.stdout.splitlines()[-1] == "imported"
+    shown = "Failed to import warp" in done.stdout
+    if importlib.util.find_spec("warp") is None:
+        assert shown == verbose, done.stdout

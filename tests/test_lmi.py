@@ -339,3 +339,32 @@ def test_cli(tmp_path):
     missing = subprocess.run([*run, "verify", "cartpole", "--dir", str(tmp_path)], text=True,
                              capture_output=True)  # fmt: skip
     assert missing.returncode == 1 and "python -m lmi solve cartpole" in missing.stderr
+
+
+def test_training_loader_refuses_an_envelope_other_than_the_verified_one(tmp_path):
+    """P scaled by 0.01 is still positive definite (it passes every shape and SPD check) but is
+    not what was verified: the loader refuses it naming the file, ``lmi verify`` rejects it on
+    the mathematics, and the committed artifacts all carry the digest of what they hold."""
+    import shutil
+
+    import lmi.__main__
+    from lmi.envelope import envelope_digest
+
+    for task in ("cartpole", "glucose", "quadrotor", "quadruped"):
+        assert lmi.load_report(task)["digest"] == envelope_digest(load_envelope(task))
+    for suffix in (".npz", ".json"):
+        shutil.copy(lmi.envelope.ENVELOPE_DIR / f"cartpole{suffix}", tmp_path)
+    load_envelope("cartpole", tmp_path)  # an unchanged copy loads
+    path = tmp_path / "cartpole.npz"
+    with np.load(path, allow_pickle=False) as z:
+        arrays = {k: z[k] for k in z.files}
+    arrays["P"] = arrays["P"] * 0.01
+    np.savez(path, **arrays)
+    with pytest.raises(EnvelopeError, match=rf"{path} is not the envelope that was verified"):
+        load_envelope("cartpole", tmp_path)
+    scaled = load_envelope("cartpole", tmp_path, check_digest=False)
+    np.testing.assert_allclose(scaled.P, 0.01 * load_envelope("cartpole").P)
+    assert lmi.__main__.main(["verify", "cartpole", "--dir", str(tmp_path)]) == 1
+    (tmp_path / "cartpole.json").write_text("{")
+    with pytest.raises(EnvelopeError, match="missing or damaged solve report"):
+        load_envelope("cartpole", tmp_path)

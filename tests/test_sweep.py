@@ -87,3 +87,34 @@ def test_seed_steps_left_count_what_a_resumed_or_finished_run_still_needs(tmp_pa
     assert seed_steps_left(config, resumed) == 3 * 60_000
     (resumed / "done.json").write_text("{}")
     assert seed_steps_left(config, resumed) == 0
+
+
+def test_empty_or_repeated_method_entries_are_refused():
+    with pytest.raises(SystemExit, match=r"'autosafe,,sac' has an empty entry \(number 2\)"):
+        parse_methods("autosafe,,sac")
+    with pytest.raises(SystemExit, match="'sac,autosafe,sac' names sac more than once"):
+        parse_methods("sac,autosafe,sac")
+
+
+@pytest.mark.parametrize(
+    ("option", "message"),
+    [
+        (["--seeds", "0"], "seeds must be >= 1, got 0"),
+        (["--steps", "-5"], "total_steps must be >= 1, got -5"),
+    ],
+)
+def test_bad_numbers_are_refused_before_anything_is_written(tmp_path, option, message):
+    out = tmp_path / "results"
+    with pytest.raises(SystemExit, match=message):
+        main(["--task", "glucose", "--methods", "sac", "--out", str(out), *option])
+    assert not out.exists()
+
+
+def test_an_unwritable_results_root_is_one_line_naming_it(tmp_path):
+    blocker = tmp_path / "file"
+    blocker.write_text("not a directory")
+    with pytest.raises(SystemExit) as raised:
+        main(["--task", "glucose", "--methods", "sac", "--out", str(blocker / "runs")])
+    text = str(raised.value)
+    assert "\n" not in text and f"--out '{blocker / 'runs'}'" in text
+    assert "expected a writable directory" in text

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import json
 
 import jax
@@ -14,6 +15,7 @@ from autosafe_jax import load_policy
 from autosafe_jax.config import TrainConfig, paper_config, smoke_config
 from autosafe_jax.runner import (
     ConfigMismatchError,
+    DamagedFileError,
     InChunkProgress,
     SeedParallel,
     TrainingDivergedError,
@@ -352,3 +354,31 @@ def test_warmup_actions_uniform_or_the_fresh_actors_own():
     assert paper_config("quadrotor").warmup_actions == "policy"
     with pytest.raises(ValueError, match="warmup_actions must be one of"):
         tiny(warmup_actions="random")
+
+
+def test_damaged_run_files_are_named_and_a_finished_history_is_rebuilt(tmp_path):
+    """A cut ``metrics.jsonl`` of a finished run: reading it names the file and the line, and
+    starting the run again rebuilds it from the checkpoint (nothing finished is lost). A damaged
+    ``config.json`` is refused with its path and what to do, never a bare JSON error."""
+    config = tiny(total_steps=200)
+    run_dir = tmp_path / "run"
+    whole = run(config, run_dir, log=lambda _: None)
+    metrics = run_dir / "metrics.jsonl"
+    text = metrics.read_text()
+    metrics.write_text(text[: len(text) // 2])  # cut inside a line
+    with pytest.raises(DamagedFileError, match=rf"{metrics} line \d+ is damaged"):
+        read_metrics(run_dir)
+    lines: list[str] = []
+    assert run(config, run_dir, log=lines.append) == whole
+    assert read_metrics(run_dir) == whole
+    assert any("rebuilt it from checkpoint 0" in line for line in lines)
+
+    other = dataclasses.replace(config, task="glucose", episode_length=100)
+    (run_dir / "config.json").write_text(json.dumps(other.to_dict()))
+    with pytest.raises(ValueError, match=r"describes a glucose/autosafe run, but checkpoint 0 "):
+        load_policy(run_dir)
+    (run_dir / "config.json").write_text('{"task": "cartpole", "seeds": ')
+    with pytest.raises(DamagedFileError, match=r"config.json is damaged .*delete it to continue"):
+        run(config, run_dir, log=lambda _: None)
+    with pytest.raises(ValueError, match=r"config.json is damaged"):
+        load_policy(run_dir)

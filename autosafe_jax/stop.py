@@ -1,0 +1,80 @@
+"""Clean stops on SIGINT and SIGTERM for command-line training.
+
+Inside ``with stop_on_signals():`` (the sweep's CLI; a notebook keeps Python's own Ctrl-C)
+either signal raises ``RunInterrupted`` in the main thread as soon as the current jitted
+segment (at most ``segment_target_steps`` steps) returns. A signal that arrives while a chunk's
+checkpoint and metrics are being written is held until they are complete (``uninterrupted``), so
+a finished chunk is always kept. The training loop adds where the run stopped to the exception;
+the CLI prints it with the command that resumes, and exits with ``128 + signal``.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import signal
+from collections.abc import Iterator
+
+_STATE: dict = {"critical": 0, "deferred": None}
+
+
+class RunInterrupted(Exception):
+    """Training was stopped by a signal; ``signum`` is the signal, the text says where."""
+
+    def __init__(self, signum: int, where: str = "") -> None:
+        self.signum = signum
+        name = signal.Signals(signum).name
+        super().__init__(where or f"stopped by {name}")
+
+    @property
+    def exit_code(self) -> int:
+        """The shell's convention for a process ended by this signal."""
+        return 128 + self.signum
+
+
+def _handler(signum: int, _frame) -> None:
+    if _STATE["critical"]:
+        _STATE["deferred"] = signum
+        return
+    raise RunInterrupted(signum)
+
+
+@contextlib.contextmanager
+def stop_on_signals() -> Iterator[None]:
+    """Within the block, SIGINT and SIGTERM raise ``RunInterrupted`` (enter it in the main
+    thread); the previous handlers come back when it ends."""
+    previous = {s: signal.signal(s, _handler) for s in (signal.SIGINT, signal.SIGTERM)}
+    try:
+        yield
+    finally:
+        for signum, handler in previous.items():
+            signal.signal(signum, handler)
+
+
+@contextlib.contextmanager
+def uninterrupted() -> Iterator[None]:
+    """Hold a stop signal until the block (a checkpoint write) ends, then raise it."""
+    _STATE["critical"] += 1
+    try:
+        yield
+    finally:
+        _STATE["critical"] -= 1
+        deferred = _STATE["deferred"]
+        if not _STATE["critical"] and deferred is not None:
+            _STATE["deferred"] = None
+            raise RunInterrupted(deferred)
+
+
+def stopped_text(label: str, signum: int, chunk: int, chunk_steps: int, saved: int | None) -> str:
+    """Where a run stopped: the chunk abandoned (``chunk``) and the newest checkpoint kept
+    (``saved``, a chunk index, or None)."""
+    name = signal.Signals(signum).name
+    if saved is not None and saved >= chunk:
+        return f"{label} stopped by {name} after checkpointing chunk {saved}; nothing is lost"
+    kept = f"its checkpoint of chunk {saved}" if saved is not None else "no checkpoint yet"
+    return (
+        f"{label} stopped by {name} inside chunk {chunk} (steps {chunk * chunk_steps}-"
+        f"{(chunk + 1) * chunk_steps}), which will be trained again; the run keeps {kept}"
+    )
+
+
+__all__ = ["RunInterrupted", "stop_on_signals", "stopped_text", "uninterrupted"]

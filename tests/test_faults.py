@@ -1,0 +1,148 @@
+"""Faults made for real: a second writer on a run directory, and a holder killed with -9."""
+
+from __future__ import annotations
+
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+
+from autosafe_jax.config import smoke_config
+from autosafe_jax.runlock import LOCK_NAME, RunLockedError, writer_lock
+from autosafe_jax.runner import read_metrics, run
+
+ROOT = Path(__file__).parent.parent
+
+HOLD = """
+import sys, time
+from autosafe_jax.runlock import writer_lock
+with writer_lock(sys.argv[1]):
+    print("holding", flush=True)
+    time.sleep(600)
+"""
+
+
+def _holder(run_dir: Path) -> subprocess.Popen:
+    proc = subprocess.Popen(
+        [sys.executable, "-c", HOLD, str(run_dir)], cwd=ROOT, stdout=subprocess.PIPE, text=True
+    )
+    assert proc.stdout.readline().strip() == "holding"
+    return proc
+
+
+def test_a_second_writer_is_refused_naming_the_holder_and_a_dead_holder_never_blocks(tmp_path):
+    run_dir = tmp_path / "cartpole" / "sac"
+    run_dir.mkdir(parents=True)
+    config = smoke_config("cartpole", "sac")
+    holder = _holder(run_dir)
+    try:
+        with pytest.raises(RunLockedError, match=rf"is being trained by pid {holder.pid} on "):
+            run(config, run_dir, log=lambda _: None)
+        assert not (run_dir / "config.json").exists()  # refused before touching anything
+    finally:
+        os.kill(holder.pid, signal.SIGKILL)
+        holder.wait(timeout=60)
+    assert (run_dir / LOCK_NAME).exists()  # left behind by the killed holder
+    rows = run(config, run_dir, log=lambda _: None)
+    assert rows == read_metrics(run_dir) and (run_dir / "done.json").exists()
+
+
+def test_the_lock_is_released_when_the_block_ends_or_raises(tmp_path):
+    with writer_lock(tmp_path):
+        with pytest.raises(RunLockedError):
+            # A second open file description conflicts even within one process.
+            with writer_lock(tmp_path):
+                pass
+    with pytest.raises(KeyError):
+        with writer_lock(tmp_path):
+            raise KeyError("inside the block")
+    with writer_lock(tmp_path):  # free again: acquiring does not raise
+        pass
+
+
+def test_a_second_sweep_on_the_same_out_exits_with_one_line(tmp_path):
+    run_dir = tmp_path / "glucose" / "sac"
+    run_dir.mkdir(parents=True)
+    holder = _holder(run_dir)
+    try:
+        args = ["--task", "glucose", "--methods", "sac", "--seeds", "1", "--steps", "200"]
+        done = subprocess.run(
+            [
+                sys.executable,
+                "-m",
+                "experiments.sweep",
+                *args,
+                "--out",
+                str(tmp_path),
+                "--devices",
+                "1",
+                "--no-plot",
+            ],
+            cwd=ROOT,
+            capture_output=True,
+            text=True,
+            timeout=600,
+        )
+    finally:
+        os.kill(holder.pid, signal.SIGKILL)
+        holder.wait(timeout=60)
+    assert done.returncode == 1
+    last = done.stderr.strip().splitlines()[-1]
+    assert last.startswith(f"error: {run_dir} is being trained by pid {holder.pid}"), done.stderr
+    assert "Traceback" not in done.stderr
+
+
+def _sweep(out: Path, methods: str = "sac") -> list[str]:
+    args = ["--task", "glucose", "--methods", methods, "--seeds", "1", "--steps", "3000"]
+    chunks = ["--chunk-steps", "500", "--warmup-steps", "100", "--devices", "1", "--no-plot"]
+    return [sys.executable, "-m", "experiments.sweep", *args, *chunks, "--out", str(out)]
+
+
+@pytest.mark.parametrize(
+    ("signum", "methods"),
+    [(signal.SIGINT, "sac"), (signal.SIGTERM, "sac"), (signal.SIGINT, "autosafe,sac")],
+)
+def test_a_stop_signal_says_where_the_run_stopped_and_keeps_every_finished_chunk(
+    tmp_path, signum, methods
+):
+    """A real sweep (one method alone, or two in a grid program) stopped by SIGINT or SIGTERM
+    once its first chunk is on disk: exit code 128 + signal, one line saying where it stopped
+    and one with the command that resumes, no traceback; the rerun finishes with every chunk."""
+    run_dir = tmp_path / "glucose" / "sac"
+    command = _sweep(tmp_path, methods)
+    proc = subprocess.Popen(
+        command, cwd=ROOT, stderr=subprocess.PIPE, stdout=subprocess.DEVNULL, text=True
+    )
+    deadline = time.monotonic() + 540
+    while not read_metrics_safely(run_dir) and time.monotonic() < deadline:
+        if proc.poll() is not None:
+            break
+        time.sleep(0.2)
+    proc.send_signal(signum)
+    _, err = proc.communicate(timeout=300)
+    if proc.returncode == 0:
+        pytest.skip("the sweep finished before the signal arrived")
+    assert proc.returncode == 128 + signum, err
+    assert "Traceback" not in err
+    lines = err.strip().splitlines()
+    name = signal.Signals(signum).name
+    assert lines[-2].startswith("[glucose/") and f"] stopped by {name}" in lines[-2], err
+    assert lines[-1].startswith("resume with the same command: ") and "--steps 3000" in lines[-1]
+    kept = read_metrics(run_dir)
+    assert kept and not (run_dir / "done.json").exists()
+    done = subprocess.run(command, cwd=ROOT, capture_output=True, text=True, timeout=600)
+    assert done.returncode == 0, done.stderr[-2000:]
+    rows = read_metrics(run_dir)
+    assert [r["chunk"] for r in rows] == list(range(6)) and rows[: len(kept)] == kept
+
+
+def read_metrics_safely(run_dir: Path) -> list[dict]:
+    """The run's rows, or none while the file is missing or being replaced."""
+    try:
+        return read_metrics(run_dir)
+    except (OSError, ValueError):
+        return []
