@@ -44,9 +44,11 @@ from autosafe_jax.runner import (
     check_config,
     last_chunk,
     progress_line,
+    quarantine,
     record_chunk,
     restore_checkpoint,
     seed_keys,
+    usable_checkpoint,
     write_done,
 )
 from autosafe_jax.stop import RunInterrupted, stopped_text, uninterrupted
@@ -240,8 +242,17 @@ def start_members(
     log: Callable[[str], None],
 ) -> tuple[TrainState, list[list[dict]], int]:
     """The grid state to train from (fresh, or every member's latest checkpoint, which must be
-    the same chunk), each member's metric rows so far, and the next chunk's index."""
-    latest = {m.latest_step() for m in managers}
+    the same chunk), each member's metric rows so far, and the next chunk's index. Damaged
+    checkpoints are skipped as in ``runner.usable_checkpoint``."""
+    steps = [usable_checkpoint(m, label, log) for m in managers]
+    if len(set(steps)) > 1 and None not in steps:
+        # A member's newest checkpoint was damaged: all go back to the newest chunk they share.
+        for manager in managers:
+            for newer in [s for s in manager.all_steps() if s > min(steps)]:
+                log(f"{label} moving {manager.directory}/{newer} aside to resume with the others")
+                quarantine(manager, newer)
+        steps = [min(steps)] * len(steps)
+    latest = set(steps)
     if len(latest) != 1:
         raise ValueError(f"{label} members stand at different chunks {sorted(latest, key=str)}")
     (latest,) = latest

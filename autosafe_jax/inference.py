@@ -23,6 +23,7 @@ import jax
 import jax.numpy as jnp
 import orbax.checkpoint as ocp
 
+from autosafe_jax.ckpt_digest import usable_steps
 from autosafe_jax.config import TrainConfig
 from autosafe_jax.methods import get_method
 from autosafe_jax.networks import Actor
@@ -93,6 +94,20 @@ class LoadedPolicy:
         return self._jitted(self.params, obs, safety_state, key, bool(deterministic))
 
 
+def newest_verified_step(manager: ocp.CheckpointManager) -> int:
+    """The newest checkpoint whose files match their digest (or that predates digests); errors
+    name the run when it has none, or none that verifies. Read-only: nothing is moved."""
+    directory = Path(str(manager.directory))
+    verdicts = usable_steps(directory, list(manager.all_steps()))
+    if not verdicts:
+        raise FileNotFoundError(f"{directory.parent} has no checkpoint yet")
+    for step, problem in verdicts:
+        if problem is None or problem.startswith("unverified"):
+            return step
+    reasons = "; ".join(f"checkpoint {step}: {problem}" for step, problem in verdicts)
+    raise ValueError(f"no checkpoint in {directory} verifies ({reasons})")
+
+
 def load_policy(run_dir: str | Path, seed_index: int = 0) -> LoadedPolicy:
     """Load the latest checkpointed policy of ``run_dir`` for seed ``seed_index``.
 
@@ -112,9 +127,7 @@ def load_policy(run_dir: str | Path, seed_index: int = 0) -> LoadedPolicy:
     method = get_method(config.method)
     env = make_env(config)
     manager = ocp.CheckpointManager((run_dir / "checkpoints").absolute())
-    step = manager.latest_step()
-    if step is None:
-        raise FileNotFoundError(f"{run_dir} has no checkpoint yet")
+    step = newest_verified_step(manager)
     actor = Actor(hidden=config.hidden, action_size=int(env.action_size))
     obs_size = int(env.observation_size) + method.obs_extra
     one = jax.eval_shape(actor.init, jax.random.PRNGKey(0), jnp.zeros(obs_size))

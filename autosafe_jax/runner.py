@@ -5,8 +5,11 @@ Run directory layout (``run_dir``)::
     config.json          the TrainConfig that produced the run
     metrics.jsonl        one JSON row per (chunk, seed), rewritten atomically after every chunk
     checkpoints/<chunk>/ orbax: the complete TrainState of every seed + the policy (+ the
-                         method's state when it has one) + metadata
+                         method's state when it has one) + metadata, and digest.json (the
+                         SHA-256 of its files: ``ckpt_digest``)
+    damaged_checkpoints/ checkpoints that failed their digest, moved aside (never trained from)
     done.json            written when the run finished (a sweep skips such runs)
+    .writer.lock         the training process's lock (``runlock``: one writer per run)
 
 A killed run resumes from its last checkpoint and ends with results identical to an
 uninterrupted one (the whole state, keys included, is checkpointed; metrics history too). It
@@ -17,6 +20,7 @@ from __future__ import annotations
 
 import json
 import math
+import shutil
 import sys
 import time
 from collections.abc import Callable
@@ -29,6 +33,7 @@ import numpy as np
 import orbax.checkpoint as ocp
 from jax.sharding import Mesh, NamedSharding, PartitionSpec
 
+from autosafe_jax.ckpt_digest import usable_steps, write_digest
 from autosafe_jax.config import TrainConfig
 from autosafe_jax.runlock import writer_lock
 from autosafe_jax.stop import RunInterrupted, stopped_text, uninterrupted
@@ -468,9 +473,10 @@ def start_state(
     manager: ocp.CheckpointManager,
     log: Callable[[str], None],
 ) -> tuple[TrainState, list[dict], int]:
-    """The state to train from: fresh, or the latest checkpoint in ``run_dir`` (re-laid out on
-    this process's devices); with the metric rows so far and the next chunk's index."""
-    latest = manager.latest_step()
+    """The state to train from: fresh, or the newest checkpoint in ``run_dir`` that verifies
+    (``usable_checkpoint``; re-laid out on this process's devices); with the metric rows so far
+    and the next chunk's index."""
+    latest = usable_checkpoint(manager, f"[{config.task}/{config.method}]", log)
     if latest is None:
         return parallel.initial_state(), [], 0
     state, meta = restore_checkpoint(manager, latest, parallel)
@@ -482,6 +488,43 @@ def start_state(
         )
     log(f"[{config.task}/{config.method}] resuming after chunk {latest} from {run_dir}{layout}")
     return state, meta["history"], latest + 1
+
+
+def usable_checkpoint(
+    manager: ocp.CheckpointManager, label: str, log: Callable[[str], None]
+) -> int | None:
+    """The newest checkpoint step whose files match their digest (``ckpt_digest``), or None if
+    there is none at all. Newer damaged ones are reported by name and moved out of the way to
+    ``<run>/damaged_checkpoints/`` (the chunks they held are trained again); a checkpoint from
+    before digests is used with a note. If checkpoints exist but none verifies, raise
+    ``DamagedFileError`` naming them."""
+    directory = Path(str(manager.directory))
+    verdicts = usable_steps(directory, list(manager.all_steps()))
+    for step, problem in verdicts:
+        if problem is None or problem.startswith("unverified"):
+            if problem is not None:
+                log(f"{label} checkpoint {step} in {directory} is {problem}; using it")
+            return step
+        log(f"{label} checkpoint {step} in {directory} is damaged ({problem}); skipped")
+        quarantine(manager, step)
+    if verdicts:
+        raise DamagedFileError(
+            f"{label} no checkpoint in {directory} verifies (moved to "
+            f"{directory.parent / 'damaged_checkpoints'}); delete the run directory to train it "
+            "again from the start"
+        )
+    return None
+
+
+def quarantine(manager: ocp.CheckpointManager, step: int) -> Path:
+    """Move checkpoint ``step`` to ``<run>/damaged_checkpoints/<step>-<time>`` (kept for a
+    look, never trained from) and make ``manager`` forget it; returns the new path."""
+    directory = Path(str(manager.directory))
+    target = directory.parent / "damaged_checkpoints" / f"{step}-{time.strftime('%Y%m%dT%H%M%S')}"
+    target.parent.mkdir(parents=True, exist_ok=True)
+    shutil.move(str(directory / str(step)), str(target))
+    manager.reload()
+    return target
 
 
 def last_chunk(config: TrainConfig, first_chunk: int, max_chunks: int | None) -> int:
@@ -542,6 +585,7 @@ def save_chunk(
         ),
     )
     manager.wait_until_finished()
+    write_digest(Path(str(manager.directory)) / str(chunk))
 
 
 def write_done(

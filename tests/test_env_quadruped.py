@@ -374,27 +374,37 @@ def test_navigator_turns_towards_the_current_goal(env, batch_step):
     np.testing.assert_allclose(action[5], base[5] + 10.0 * np.clip(bearing, -0.5, 0.5), atol=1e-5)
 
 
-def _repeat_vs_single(env, e0, repeat):
-    """One policy step of ``repeat`` controller steps, and ``repeat`` single controller steps
-    under the same action from the same start (same terrain)."""
+@pytest.fixture(scope="module")
+def repeat_fns(env):
+    """Jitted once for both tests: reset, one policy step (the task's repeat) and one
+    controller step (repeat 1, four times the episode length so the same time limit holds)."""
+    held = env.params
+    single = held.replace(action_repeat=1, episode_length=held.episode_length * held.action_repeat)
+    reset = jax.jit(lambda rng, e0: env.reset_at(rng, e0, held))
+    return (
+        reset,
+        jax.jit(lambda s, a: env.step(s, a, held)),
+        jax.jit(lambda s, a: env.step(s, a, single)),
+    )
+
+
+def _repeat_vs_single(repeat_fns, e0):
+    """One policy step, and ``action_repeat`` single controller steps (every state kept) under
+    the same action from the same start (same terrain)."""
+    reset, step_held, step_single = repeat_fns
     action = jnp.asarray([0.5, -0.3, 0.2, 1.0, -1.0, 2.0], jnp.float32)
-    held = env.params.replace(action_repeat=repeat)
-    single = env.params.replace(action_repeat=1, episode_length=env.params.episode_length * repeat)
-    start = env.reset_at(jax.random.PRNGKey(4), jnp.asarray(e0, jnp.float32), held)
-    one = jax.jit(env.step, static_argnums=2)(start, action, held)
-    step1 = jax.jit(env.step, static_argnums=2)
-    state, rewards = start, []
-    for _ in range(repeat):
-        state = step1(state, action, single)
-        rewards.append(float(state.reward))
-    return one, state, rewards
+    start = reset(jax.random.PRNGKey(4), jnp.asarray(e0, jnp.float32))
+    singles = [start]
+    for _ in range(qm.ACTION_REPEAT):
+        singles.append(step_single(singles[-1], action))
+    return step_held(start, action), singles[1:]
 
 
-def test_action_repeat_equals_controller_steps_under_a_held_action(env):
+def test_action_repeat_equals_controller_steps_under_a_held_action(env, repeat_fns):
     """A 50-Hz policy step is ``action_repeat`` 200-Hz controller steps with the action held:
     the same physics and controller state, the reward summed, one step counted."""
-    one, many, rewards = _repeat_vs_single(env, np.zeros(9), env.params.action_repeat)
-    _, fewer, _ = _repeat_vs_single(env, np.zeros(9), env.params.action_repeat - 1)
+    one, singles = _repeat_vs_single(repeat_fns, np.zeros(9))
+    many, fewer = singles[-1], singles[-2]
     assert env.params.action_repeat == qm.ACTION_REPEAT == 4
     assert abs(env.policy_period - qm.DT) < 1e-9 and abs(qm.DT - 0.02) < 1e-9
     # The programs differ (one loop, four calls), so contacts amplify float rounding in the
@@ -404,17 +414,18 @@ def test_action_repeat_equals_controller_steps_under_a_held_action(env):
     assert gap < 0.01 * np.abs(np.asarray(fewer.pipeline_state.qpos) - q_many).max(), gap
     np.testing.assert_allclose(q_one[:7], q_many[:7], atol=1e-5)  # trunk pose
     np.testing.assert_allclose(one.obs, many.obs, atol=1e-3)
+    rewards = [float(s.reward) for s in singles]
     np.testing.assert_allclose(float(one.reward), sum(rewards), rtol=1e-5)
     assert int(one.steps) == 1 and int(many.steps) == env.params.action_repeat
 
 
-def test_violation_inside_the_repeat_ends_the_step_there(env):
+def test_violation_inside_the_repeat_ends_the_step_there(repeat_fns):
     """Starting below the height floor, the first controller step violates: the policy step
     returns that state and that step's reward, not three more controller steps."""
     e0 = np.zeros(9, np.float32)
     e0[0] = qm.Z_MIN - qm.Z_STAR - 0.02
-    one, _, rewards = _repeat_vs_single(env, e0, env.params.action_repeat)
-    _, first, _ = _repeat_vs_single(env, e0, 1)
+    one, singles = _repeat_vs_single(repeat_fns, e0)
+    first = singles[0]
     assert float(one.violation) == 1.0 and float(one.done) == 1.0
     np.testing.assert_allclose(one.pipeline_state.qpos, first.pipeline_state.qpos, atol=1e-6)
-    np.testing.assert_allclose(float(one.reward), rewards[0], rtol=1e-6)
+    np.testing.assert_allclose(float(one.reward), float(first.reward), rtol=1e-6)

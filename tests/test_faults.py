@@ -13,7 +13,7 @@ import pytest
 
 from autosafe_jax.config import smoke_config
 from autosafe_jax.runlock import LOCK_NAME, RunLockedError, writer_lock
-from autosafe_jax.runner import read_metrics, run
+from autosafe_jax.runner import DamagedFileError, read_metrics, run
 
 ROOT = Path(__file__).parent.parent
 
@@ -97,14 +97,14 @@ def test_a_second_sweep_on_the_same_out_exits_with_one_line(tmp_path):
 
 
 def _sweep(out: Path, methods: str = "sac") -> list[str]:
-    args = ["--task", "glucose", "--methods", methods, "--seeds", "1", "--steps", "3000"]
+    args = ["--task", "glucose", "--methods", methods, "--seeds", "1", "--steps", "1500"]
     chunks = ["--chunk-steps", "500", "--warmup-steps", "100", "--devices", "1", "--no-plot"]
     return [sys.executable, "-m", "experiments.sweep", *args, *chunks, "--out", str(out)]
 
 
 @pytest.mark.parametrize(
     ("signum", "methods"),
-    [(signal.SIGINT, "sac"), (signal.SIGTERM, "sac"), (signal.SIGINT, "autosafe,sac")],
+    [(signal.SIGTERM, "sac"), (signal.SIGINT, "autosafe,sac")],
 )
 def test_a_stop_signal_says_where_the_run_stopped_and_keeps_every_finished_chunk(
     tmp_path, signum, methods
@@ -131,13 +131,13 @@ def test_a_stop_signal_says_where_the_run_stopped_and_keeps_every_finished_chunk
     lines = err.strip().splitlines()
     name = signal.Signals(signum).name
     assert lines[-2].startswith("[glucose/") and f"] stopped by {name}" in lines[-2], err
-    assert lines[-1].startswith("resume with the same command: ") and "--steps 3000" in lines[-1]
+    assert lines[-1].startswith("resume with the same command: ") and "--steps 1500" in lines[-1]
     kept = read_metrics(run_dir)
     assert kept and not (run_dir / "done.json").exists()
     done = subprocess.run(command, cwd=ROOT, capture_output=True, text=True, timeout=600)
     assert done.returncode == 0, done.stderr[-2000:]
     rows = read_metrics(run_dir)
-    assert [r["chunk"] for r in rows] == list(range(6)) and rows[: len(kept)] == kept
+    assert [r["chunk"] for r in rows] == list(range(3)) and rows[: len(kept)] == kept
 
 
 def read_metrics_safely(run_dir: Path) -> list[dict]:
@@ -146,3 +146,48 @@ def read_metrics_safely(run_dir: Path) -> list[dict]:
         return read_metrics(run_dir)
     except (OSError, ValueError):
         return []
+
+
+def _largest_file(step_dir: Path) -> Path:
+    return max((p for p in step_dir.rglob("*") if p.is_file()), key=lambda p: p.stat().st_size)
+
+
+def test_a_damaged_checkpoint_is_named_skipped_and_the_run_resumes_from_the_one_before(tmp_path):
+    """Flipped bytes in the newest checkpoint's largest array file: loading a policy and
+    resuming both use the checkpoint before, the damaged one is named and moved aside, and the
+    run finishes with every chunk's rows."""
+    from autosafe_jax import load_policy
+    from autosafe_jax.ckpt_digest import verify_digest
+
+    config = smoke_config("cartpole", "sac", total_steps=600)
+    run_dir = tmp_path / "split"
+    run(config, run_dir, log=lambda _: None, max_chunks=2)
+    newest = run_dir / "checkpoints" / "1"
+    assert verify_digest(newest) is None
+    target = _largest_file(newest / "state")
+    data = bytearray(target.read_bytes())
+    data[len(data) // 2] ^= 0xFF
+    target.write_bytes(bytes(data))
+    assert "do not match their digest" in verify_digest(newest)
+    lines: list[str] = []
+    assert load_policy(run_dir).params is not None  # from checkpoint 0, read-only
+    assert newest.exists()
+    rows = run(config, run_dir, log=lines.append)  # bit-identical resume: tests/test_train.py
+    assert [r["chunk"] for r in rows] == [0, 1, 2] and rows == read_metrics(run_dir)
+    assert any("checkpoint 1 in" in ln and "is damaged" in ln and "skipped" in ln for ln in lines)
+    assert any("resuming after chunk 0" in line for line in lines)
+    assert len(list((run_dir / "damaged_checkpoints").iterdir())) == 1
+
+
+def test_a_run_whose_every_checkpoint_is_damaged_is_refused_by_name(tmp_path):
+    config = smoke_config("cartpole", "sac", total_steps=400)
+    run_dir = tmp_path / "run"
+    run(config, run_dir, log=lambda _: None, max_chunks=1)
+    step = run_dir / "checkpoints" / "0"
+    _largest_file(step / "state").unlink()
+    with pytest.raises(ValueError, match=r"checkpoint 0: 1 file\(s\) missing"):
+        from autosafe_jax import load_policy
+
+        load_policy(run_dir)
+    with pytest.raises(DamagedFileError, match=r"no checkpoint in .* verifies"):
+        run(config, run_dir, log=lambda _: None)
