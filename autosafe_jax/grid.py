@@ -24,7 +24,6 @@ from __future__ import annotations
 import contextlib
 import dataclasses
 import sys
-import time
 from collections.abc import Callable
 from pathlib import Path
 from typing import Any
@@ -48,6 +47,7 @@ from autosafe_jax.runner import (
     record_chunk,
     restore_checkpoint,
     seed_keys,
+    timed_chunk,
     usable_checkpoint,
     write_done,
 )
@@ -310,10 +310,8 @@ def train_grid(
     chunk = first_chunk
     try:
         for chunk in range(first_chunk, last):
-            start = time.perf_counter()
-            state, metrics = program(state, progress)
-            metrics = jax.device_get(metrics)
-            chunk_s.append(time.perf_counter() - start)
+            state, metrics, seconds = timed_chunk(program, state, progress)
+            chunk_s.append(seconds)
             rate = parallel.runs * base.chunk_steps / chunk_s[-1]
             with uninterrupted():  # every member keeps the chunk, or none does
                 for m, (config, run_dir) in enumerate(zip(configs, run_dirs, strict=True)):

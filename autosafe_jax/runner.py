@@ -445,10 +445,8 @@ def train_run(
     chunk = first_chunk
     try:
         for chunk in range(first_chunk, last):
-            start = time.perf_counter()
-            state, metrics = compiled(state, progress)
-            metrics = jax.device_get(metrics)
-            chunk_s.append(time.perf_counter() - start)
+            state, metrics, seconds = timed_chunk(compiled, state, progress)
+            chunk_s.append(seconds)
             rows = record_chunk(
                 config, run_dir, manager, chunk, state, metrics, history, parallel.padded
             )
@@ -464,6 +462,17 @@ def train_run(
         write_done(done_path, compile_s, chunk_s, steps, parallel.num_devices)
     manager.close()
     return history
+
+
+def timed_chunk(
+    program: SegmentedChunk, state: TrainState, progress: Callable[[TrainState], None]
+) -> tuple[TrainState, dict, float]:
+    """One chunk of ``program`` from ``state`` (``progress`` between its segments): the new
+    state, the chunk's metrics on the host, and the seconds it took."""
+    start = time.perf_counter()
+    state, metrics = program(state, progress)
+    metrics = jax.device_get(metrics)
+    return state, metrics, time.perf_counter() - start
 
 
 def start_state(
