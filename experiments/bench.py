@@ -30,6 +30,7 @@ import statistics
 import subprocess
 import sys
 import time
+from collections.abc import Callable
 from datetime import datetime, timezone
 from pathlib import Path
 from typing import Any
@@ -680,6 +681,13 @@ def build_parser() -> argparse.ArgumentParser:
         description=__doc__,
         formatter_class=argparse.RawDescriptionHelpFormatter,
     )
+    add_point_options(parser)
+    add_section_options(parser)
+    return parser
+
+
+def add_point_options(parser: argparse.ArgumentParser) -> None:
+    """The options that size the timed training points."""
     parser.add_argument("--quick", action="store_true", help="tiny sizes for a smoke test")
     parser.add_argument(
         "--seeds", default="1,5", help="headline seed counts on cart-pole (default 1,5)"
@@ -717,6 +725,10 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument(
         "--devices", type=int, default=2, help="host devices for multi-seed points (default 2)"
     )
+
+
+def add_section_options(parser: argparse.ArgumentParser) -> None:
+    """The options of the flops, peak and grid sections, the output and the selection."""
     parser.add_argument("--matmul-reps", type=int, default=2000, help="matmuls per timed peak call")
     parser.add_argument(
         "--update-reps", type=int, default=500, help="updates in the update-only timing"
@@ -739,7 +751,6 @@ def build_parser() -> argparse.ArgumentParser:
         "--grid-seeds", type=int, default=5, help="seeds per method in the grid section"
     )
     parser.add_argument("--worker", default=None, help=argparse.SUPPRESS)
-    return parser
 
 
 def apply_quick(args: argparse.Namespace) -> None:
@@ -797,22 +808,28 @@ def run_sections(args: argparse.Namespace) -> dict[str, Any]:
     if "tasks" in sections:
         result["tasks"] = [train(1, 1000 if args.quick else None, task) for task in tasks]
     if "quadruped" in sections:
-        counts = sorted({1, max(parse_ints(args.seeds))})
-        steps = dict(kind="env_step", task="quadruped", steps=args.env_steps)
-        log("quadruped step alone")
-        chunk = dict(chunk_steps=args.quadruped_chunk_steps, split_eval=True)
-        if args.quick:
-            chunk.update(eval_episodes=1, episode_length=50)
-        result["quadruped"] = {
-            "env_step": [measure(dict(steps, batch=b), 1) for b in counts],
-            "train": [train(s, 1000 if args.quick else None, "quadruped", **chunk) for s in counts],
-        }
+        result["quadruped"] = quadruped_section(args, train)
     if "grid" in sections:
         result["grid"] = grid_section(args)
         cartpole = result["grid"].get("cartpole", {})
         for key in ("grid_seed_steps_per_s", "single_seed_steps_per_s", "grid_speedup"):
             result[key] = cartpole.get(key)
     return result
+
+
+def quadruped_section(args: argparse.Namespace, train: Callable[..., dict]) -> dict[str, Any]:
+    """The quadruped's step alone for 1 and ``--seeds`` environments, and its training loop for
+    as many seeds, with the evaluation timed apart (``train``: ``run_sections``' point cache)."""
+    counts = sorted({1, max(parse_ints(args.seeds))})
+    steps = dict(kind="env_step", task="quadruped", steps=args.env_steps)
+    log("quadruped step alone")
+    chunk = dict(chunk_steps=args.quadruped_chunk_steps, split_eval=True)
+    if args.quick:
+        chunk.update(eval_episodes=1, episode_length=50)
+    return {
+        "env_step": [measure(dict(steps, batch=b), 1) for b in counts],
+        "train": [train(s, 1000 if args.quick else None, "quadruped", **chunk) for s in counts],
+    }
 
 
 def grid_section(args: argparse.Namespace) -> dict[str, Any]:

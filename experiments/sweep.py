@@ -67,6 +67,13 @@ def build_parser() -> argparse.ArgumentParser:
         description=__doc__,
         formatter_class=argparse.RawDescriptionHelpFormatter,
     )
+    add_run_options(parser)
+    add_output_options(parser)
+    return parser
+
+
+def add_run_options(parser: argparse.ArgumentParser) -> None:
+    """The options that choose the runs and their configuration."""
     parser.add_argument(
         "--task", required=True, help=f"one of: {', '.join(t for t in TASK_DEFAULTS)}"
     )
@@ -102,6 +109,10 @@ def build_parser() -> argparse.ArgumentParser:
         "quadrotor, uniform elsewhere)",
     )
     parser.add_argument("--seed", type=int, default=0, help="base seed (seed i = base + i)")
+
+
+def add_output_options(parser: argparse.ArgumentParser) -> None:
+    """Where results go, the devices, the program layout and what is printed."""
     parser.add_argument("--out", default="runs", help="results root (default: runs/)")
     parser.add_argument(
         "--devices",
@@ -131,7 +142,6 @@ def build_parser() -> argparse.ArgumentParser:
         help="persistent XLA cache directory (default <out>/.jax_cache): a resumed or repeated "
         "run loads its compiled chunk from it instead of compiling again; 'none' disables it",
     )
-    return parser
 
 
 def sweep_config(args: argparse.Namespace, method: str) -> TrainConfig:
