@@ -35,8 +35,17 @@ from jax.sharding import Mesh, NamedSharding, PartitionSpec
 
 from autosafe_jax.ckpt_digest import usable_steps, write_digest
 from autosafe_jax.config import TrainConfig
+from autosafe_jax.native_noise import drop_native_noise
 from autosafe_jax.runlock import writer_lock
 from autosafe_jax.stop import RunInterrupted, stopped_text, uninterrupted
+from autosafe_jax.storage import (
+    FULL_ERRNOS,
+    DiskFullError,
+    directory_bytes,
+    full_disk_cause,
+    held_stderr,
+    require_space,
+)
 from autosafe_jax.train import NAN_QUANTITIES, Trainer, TrainState, make_train
 from lmi.envelope import atomic_write
 
@@ -54,9 +63,19 @@ class TrainingDivergedError(RuntimeError):
 
 
 def write_atomic(path: Path, text: str) -> None:
-    """Write ``text`` to ``path`` through a temporary file and ``os.replace`` (never partial)."""
+    """Write ``text`` to ``path`` through a temporary file and ``os.replace`` (never partial);
+    a full disk raises ``DiskFullError`` naming the file (the old file is left as it was)."""
     path.parent.mkdir(parents=True, exist_ok=True)
-    atomic_write(path, lambda f: f.write(text.encode()))
+    data = text.encode()
+    try:
+        atomic_write(path, lambda f: f.write(data))
+    except OSError as error:
+        if error.errno not in FULL_ERRNOS:
+            raise
+        raise DiskFullError(
+            f"could not write {path} ({len(data)} bytes): {error.strerror}; the previous "
+            "version is kept; free some space and resume with the same command",
+        ) from None
 
 
 def host_fingerprint() -> str:
@@ -78,7 +97,10 @@ def enable_compile_cache(path: str | Path) -> Path:
     """Keep compiled XLA executables under ``path/<host_fingerprint()>`` across processes (jax's
     persistent cache), so a resumed or repeated run of the same program loads its chunk instead
     of compiling it; a results directory copied to another kind of CPU never loads executables
-    built for this one. Returns the absolute cache directory."""
+    built for this one. Loading from it makes XLA log harmless feature notes, which are dropped
+    from stderr (``native_noise``; ``AUTOSAFE_VERBOSE=1`` keeps them). Returns the absolute
+    cache directory."""
+    drop_native_noise()
     path = Path(path).absolute() / host_fingerprint()
     path.mkdir(parents=True, exist_ok=True)
     jax.config.update("jax_compilation_cache_dir", str(path))
@@ -313,7 +335,11 @@ class InChunkProgress:
 
 
 def _manager(run_dir: Path) -> ocp.CheckpointManager:
-    options = ocp.CheckpointManagerOptions(max_to_keep=2, create=True)
+    # Synchronous: every save is waited for at once anyway, and a failed write then surfaces
+    # in the caller's thread; temporary directories left by a killed writer are removed.
+    options = ocp.CheckpointManagerOptions(
+        max_to_keep=2, create=True, enable_async_checkpointing=False, cleanup_tmp_directories=True
+    )
     return ocp.CheckpointManager((run_dir / "checkpoints").absolute(), options=options)
 
 
@@ -578,23 +604,51 @@ def save_chunk(
 ) -> None:
     """Checkpoint ``chunk`` of one run: its whole state (leading axis ``padded`` >= seeds),
     the policy, the method's state when it has one (so load_policy can bind e.g. AdaLam's
-    learned lam) and the metadata (metric history, config, padded seed count)."""
-    method_item = {}
+    learned lam) and the metadata (metric history, config, padded seed count). Raises
+    ``DiskFullError`` before writing when the disk lacks the room, or after a write that failed
+    for lack of it (the partial checkpoint removed)."""
+    items = {"state": without_empty(state), "policy": state.agent.actor_params}
     if jax.tree.leaves(state.agent.method_state):
-        method_item = {"method_state": ocp.args.StandardSave(state.agent.method_state)}
-    manager.save(
-        chunk,
-        args=ocp.args.Composite(
-            state=ocp.args.StandardSave(without_empty(state)),
-            policy=ocp.args.StandardSave(state.agent.actor_params),
-            **method_item,
-            meta=ocp.args.JsonSave(
-                {"history": history, "config": config.to_dict(), "padded_seeds": padded}
-            ),
-        ),
+        items["method_state"] = state.agent.method_state
+    directory = Path(str(manager.directory))
+    what = f"checkpoint {chunk} of [{config.task}/{config.method}]"
+    require_space(directory, checkpoint_bytes(manager), what)
+    meta = {"history": history, "config": config.to_dict(), "padded_seeds": padded}
+    args = {name: ocp.args.StandardSave(tree) for name, tree in items.items()}
+    try:
+        with held_stderr(directory.parent / "checkpoint_error.log") as held:
+            manager.save(chunk, args=ocp.args.Composite(**args, meta=ocp.args.JsonSave(meta)))
+            manager.wait_until_finished()
+    except Exception as error:
+        raise failed_save(error, held, directory, chunk, what) from None
+    write_digest(directory / str(chunk))
+
+
+def checkpoint_bytes(manager: ocp.CheckpointManager) -> int:
+    """About what the next checkpoint will take on disk: the newest one's size. Before the
+    first there is no good guess (orbax compresses, so a buffer still mostly empty takes a
+    fraction of its arrays' bytes): 0, and a failed write is reported by ``failed_save``."""
+    latest = manager.latest_step()
+    if latest is None:
+        return 0
+    return directory_bytes(Path(str(manager.directory)) / str(latest))
+
+
+def failed_save(error: Exception, held: dict, directory: Path, chunk: int, what: str) -> Exception:
+    """The one error to raise for a checkpoint write that failed: ``DiskFullError`` naming
+    the cause when the disk (or a quota, or a file-size limit) was full, else ``error`` itself;
+    either way the partial checkpoint is removed first."""
+    for partial in directory.glob(f"{chunk}.orbax-checkpoint-tmp*"):
+        shutil.rmtree(partial, ignore_errors=True)
+    cause = full_disk_cause(error, held["text"])
+    if cause is None:
+        return error
+    log = f"; the writer's own messages are in {held['log']}" if held["log"] else ""
+    return DiskFullError(
+        f"could not write {what} in {directory}: {cause}; the partial checkpoint was removed "
+        f"and the chunks before it are kept; free some space and resume with the same "
+        f"command{log}",
     )
-    manager.wait_until_finished()
-    write_digest(Path(str(manager.directory)) / str(chunk))
 
 
 def write_done(

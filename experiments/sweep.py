@@ -134,7 +134,8 @@ def add_output_options(parser: argparse.ArgumentParser) -> None:
         "--verbose",
         action="store_true",
         help="also show the known-harmless third-party notices the sweep filters out (mujoco's "
-        "missing optional 'warp' backend); the same as AUTOSAFE_VERBOSE=1",
+        "missing optional 'warp' backend, XLA's compile-cache notes on tuning-only CPU flags); the "
+        "same as AUTOSAFE_VERBOSE=1",
     )
     parser.add_argument(
         "--compile-cache",
@@ -215,11 +216,13 @@ def run_programs(
 ) -> int:
     """Train each program (indices into ``configs``: one method alone, or a grid) in order;
     0 when all ran, else the exit code of the stop signal (after saying how to resume). Known
-    faults (a second writer, a damaged file, a changed config) end the sweep with one line."""
+    faults (a second writer, a damaged file, a changed config, a full disk) end the sweep with
+    one line."""
     from autosafe_jax.grid import run_grid
     from autosafe_jax.runlock import RunLockedError
     from autosafe_jax.runner import ConfigMismatchError, DamagedFileError, run
     from autosafe_jax.stop import RunInterrupted, stop_on_signals
+    from autosafe_jax.storage import DiskFullError
 
     with stop_on_signals():
         for number, members in enumerate(programs):
@@ -230,7 +233,7 @@ def run_programs(
                 else:
                     chosen = [configs[i] for i in members]
                     run_grid(chosen, [run_dirs[i] for i in members], later_seed_steps=later)
-            except (RunLockedError, DamagedFileError, ConfigMismatchError) as error:
+            except (RunLockedError, DamagedFileError, ConfigMismatchError, DiskFullError) as error:
                 raise SystemExit(f"error: {error}") from None
             except RunInterrupted as stop:
                 command = shlex.join([sys.executable, "-m", "experiments.sweep", *argv])

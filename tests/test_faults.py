@@ -191,3 +191,132 @@ def test_a_run_whose_every_checkpoint_is_damaged_is_refused_by_name(tmp_path):
         load_policy(run_dir)
     with pytest.raises(DamagedFileError, match=r"no checkpoint in .* verifies"):
         run(config, run_dir, log=lambda _: None)
+
+
+def _can_mount_tmpfs() -> bool:
+    probe = ["unshare", "-rm", "sh", "-c", "mount -t tmpfs -o size=1m tmpfs /mnt 2>/dev/null"]
+    try:
+        return subprocess.run(probe, capture_output=True, timeout=30).returncode == 0
+    except (OSError, subprocess.TimeoutExpired):
+        return False
+
+
+FULL_DISK_SCRIPT = """
+set -u
+mount -t tmpfs -o size=6m tmpfs "$MNT"
+"$@" --out "$MNT/out" 2> "$LOGS/first.err"; echo $? > "$LOGS/first.rc"
+ls -a "$MNT/out/glucose/sac/checkpoints" > "$LOGS/first.ls"
+mount -o remount,size=64m "$MNT"
+"$@" --out "$MNT/out" 2> "$LOGS/second.err"; echo $? > "$LOGS/second.rc"
+cp "$MNT/out/glucose/sac/metrics.jsonl" "$LOGS/"
+"""
+
+
+@pytest.mark.skipif(not _can_mount_tmpfs(), reason="needs unshare -rm to mount a small tmpfs")
+def test_a_full_disk_ends_the_sweep_with_one_line_and_the_rerun_finishes(tmp_path):
+    """A real sweep on a 6 MiB tmpfs: checkpoint 0 fits, checkpoint 1 does not. The sweep
+    exits 1 with one line naming the checkpoint, the bytes and the free space; no traceback
+    and no temporary checkpoint is left; once the disk is larger the same command resumes from
+    checkpoint 0 and finishes with every chunk."""
+    mnt, logs = tmp_path / "mnt", tmp_path / "logs"
+    mnt.mkdir()
+    logs.mkdir()
+    args = ["--task", "glucose", "--methods", "sac", "--seeds", "1", "--steps", "1000"]
+    sweep = [sys.executable, "-m", "experiments.sweep", *args, "--chunk-steps", "500"]
+    sweep += ["--warmup-steps", "100", "--devices", "1", "--no-plot", "--compile-cache", "none"]
+    env = {**os.environ, "MNT": str(mnt), "LOGS": str(logs)}
+    script = ["unshare", "-rm", "sh", "-c", FULL_DISK_SCRIPT, "sh", *sweep]
+    subprocess.run(script, cwd=ROOT, env=env, check=True, timeout=600)
+    first = (logs / "first.err").read_text()
+    assert (logs / "first.rc").read_text().strip() == "1", first
+    assert "Traceback" not in first and len(first.splitlines()) <= 6, first
+    last = first.strip().splitlines()[-1]
+    assert last.startswith("error: not enough space to write checkpoint 1 of [glucose/sac]"), last
+    assert "MiB free" in last and "resume with the same command" in last
+    assert (logs / "first.ls").read_text().split() == [".", "..", "0"]  # nothing partial
+    second = (logs / "second.err").read_text()
+    assert (logs / "second.rc").read_text().strip() == "0", second
+    assert "resuming after chunk 0" in second and "damaged" not in second
+    rows = read_metrics(logs)
+    assert [r["chunk"] for r in rows] == [0, 1]
+
+
+def test_a_write_that_fails_midway_is_reported_once_and_its_partial_checkpoint_removed(
+    tmp_path, capfd
+):
+    """A file-size limit below the checkpoint's largest array file (the write then fails
+    inside orbax's threads, past the free-space check): ``DiskFullError`` names the
+    checkpoint and the cause, the writer's own tracebacks go to a log file instead of stderr,
+    the partial checkpoint is removed, and the run resumes and finishes once the limit is
+    gone."""
+    import resource
+
+    from autosafe_jax.storage import DiskFullError
+
+    config = smoke_config("cartpole", "sac", total_steps=600)
+    run_dir = tmp_path / "run"
+    run(config, run_dir, log=lambda _: None, max_chunks=1)
+    limit = _largest_file(run_dir / "checkpoints" / "0" / "state").stat().st_size // 2
+    soft, hard = resource.getrlimit(resource.RLIMIT_FSIZE)
+    previous = signal.signal(signal.SIGXFSZ, signal.SIG_IGN)  # EFBIG instead of a kill
+    capfd.readouterr()
+    try:
+        resource.setrlimit(resource.RLIMIT_FSIZE, (limit, hard))
+        expected = r"could not write checkpoint 1 of \[cartpole/sac\].*File too large"
+        with pytest.raises(DiskFullError, match=expected):
+            run(config, run_dir, log=lambda _: None, max_chunks=1)
+    finally:
+        resource.setrlimit(resource.RLIMIT_FSIZE, (soft, hard))
+        signal.signal(signal.SIGXFSZ, previous)
+    error_text = capfd.readouterr().err
+    assert "Traceback" not in error_text and "Event loop is closed" not in error_text
+    assert "Traceback" in (run_dir / "checkpoint_error.log").read_text()
+    assert sorted(p.name for p in (run_dir / "checkpoints").iterdir()) == ["0"]
+    rows = run(config, run_dir, log=lambda _: None)
+    assert [r["chunk"] for r in rows] == [0, 1, 2]
+
+
+NOISY = r"""
+import ctypes, os, sys, time
+from autosafe_jax.native_noise import drop_native_noise
+drop_native_noise()
+aot = (b"E1215 06:54:44.012687 19644 cpu_aot_loader.cc:220] Loading XLA:CPU AOT result. Target "
+       b"machine feature +%s is not  supported on the host machine. Machine type ... SIGILL.\n")
+os.write(2, aot % b"prefer-no-gather")
+os.write(2, b"W1215 06:54:43.988524 19627 pjrt_executable.cc:642] Assume version compatibility. "
+            b"PjRt-IFRT does not track XLA executable versions.\n")
+os.write(2, b"real trouble\n")
+os.write(2, aot % b"avx512f")
+print("from python", file=sys.stderr, flush=True)
+os.write(2, aot % b"prefer-no-scatter")
+os.write(2, b"prompt> ")
+time.sleep(0.4)
+os.write(2, b"answer\n")
+if sys.argv[1] == "crash":
+    time.sleep(0.4)
+    ctypes.string_at(0)
+"""
+
+
+@pytest.mark.parametrize("ending", ["exit", "crash"])
+def test_the_cache_loads_harmless_native_notes_are_dropped_and_all_else_passes(ending):
+    """XLA's notes on the tuning-only features +prefer-no-gather/scatter and PjRt's version
+    note are dropped from fd 2; real lines (a missing ISA feature included), Python's own and
+    an unfinished prompt line pass in order; a segfault's traceback still arrives; with
+    AUTOSAFE_VERBOSE=1 nothing is dropped."""
+    command = [sys.executable, "-c", NOISY, ending]
+    quiet = subprocess.run(command, cwd=ROOT, capture_output=True, text=True, timeout=120)
+    verbose_env = {**os.environ, "AUTOSAFE_VERBOSE": "1"}
+    verbose = subprocess.run(
+        command, cwd=ROOT, capture_output=True, text=True, timeout=120, env=verbose_env
+    )
+    lines = quiet.stderr.splitlines()
+    expected = ["real trouble", lines[1], "from python", "prompt> answer"]
+    assert lines[:4] == expected and "+avx512f is not" in lines[1], quiet.stderr
+    assert "prefer-no-" not in quiet.stderr and "PjRt-IFRT" not in quiet.stderr
+    assert verbose.stderr.count("prefer-no-") == 2 and "PjRt-IFRT" in verbose.stderr
+    if ending == "crash":
+        assert quiet.returncode == -signal.SIGSEGV
+        assert "Fatal Python error: Segmentation fault" in quiet.stderr, quiet.stderr
+    else:
+        assert quiet.returncode == 0 and len(lines) == 4, quiet.stderr

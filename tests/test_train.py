@@ -335,6 +335,7 @@ print("HITS", len(hits))
 
     assert any((tmp_path / "cache" / host_fingerprint()).iterdir())
     assert hits[0] == 0 and hits[1] >= 1
+    assert "prefer-no-" not in runs[1].stderr  # XLA's harmless load notes: native_noise
 
 
 def test_warmup_actions_uniform_or_the_fresh_actors_own():
