@@ -1,15 +1,17 @@
 """Soft actor-critic with twin critics, clipped double-Q and Polyak targets, method-agnostic.
 
-``make_agent`` closes over the networks, the safety constants and the method, and returns pure
-functions: ``draw`` (the method's policy, reparameterised) and ``update`` (one gradient step on
-critic, optional cost critic, actor, optionally the entropy coefficient, then the method's own
-state). Nothing here branches on method names; the only method-dependent branch is the static
-``method.cost_critic`` flag, resolved at trace time.
+``make_agent`` gathers the networks, optimisers, safety constants and method in ``AgentParts``
+and returns pure functions bound to them: ``draw`` (the method's policy, reparameterised) and
+``update`` (one gradient step on the critic, the optional cost critic, the actor, optionally the
+entropy coefficient, then the method's own state). The losses are in ``losses``; each step here
+is one small function. Nothing branches on method names; the only method-dependent branch is
+the static ``method.cost_critic`` flag, resolved at trace time.
 """
 
 from __future__ import annotations
 
 from collections.abc import Callable
+from functools import partial
 from typing import Any, NamedTuple
 
 import jax
@@ -18,6 +20,13 @@ import optax
 from flax import struct
 
 from autosafe_jax.config import TrainConfig
+from autosafe_jax.losses import (
+    actor_objective,
+    cost_critic_target,
+    log_alpha_gradient,
+    soft_td_target,
+    twin_regression_loss,
+)
 from autosafe_jax.methods import Method, MethodContext
 from autosafe_jax.networks import Actor, TwinCritic
 from autosafe_jax.policy import SafetyConstants, squashed_gaussian
@@ -84,21 +93,23 @@ class Agent(NamedTuple):
     update: Callable[..., tuple[AgentState, UpdateInfo]]
 
 
+class AgentParts(NamedTuple):
+    """The static pieces an agent's functions are bound to (``make_agent``)."""
+
+    config: TrainConfig
+    method: Method
+    constants: SafetyConstants
+    actor: Actor
+    critic: TwinCritic
+    actor_opt: optax.GradientTransformation
+    critic_opt: optax.GradientTransformation
+    alpha_opt: optax.GradientTransformation
+    target_entropy: float
+
+
 def normalise_action(action: jax.Array, c: SafetyConstants) -> jax.Array:
     """Map physical actions (..., m) into [-1, 1] per dimension for the critic's input."""
     return 2.0 * (action - c.low) / (c.high - c.low) - 1.0
-
-
-def cost_critic_target(
-    cost: jax.Array, discount: jax.Array, qc_next: jax.Array, gamma: float
-) -> jax.Array:
-    """(B,) bootstrap target of the cost critic: ``c + gamma Q_c(s', a')`` while the episode
-    runs; a violation (``discount`` 0) is absorbing, a state that keeps costing ``c`` forever,
-    so its target is ``c / (1 - gamma)``. Without that a violation would cost one step only,
-    and crashing at once would look cheaper than returning to the envelope.
-    cost, discount, qc_next: (B,) (qc_next: the mean of the target twins, no entropy term)."""
-    absorbing = cost / (1.0 - gamma)
-    return cost + gamma * (discount * qc_next + (1.0 - discount) * absorbing)
 
 
 def make_agent(config: TrainConfig, method: Method, constants: SafetyConstants) -> Agent:
@@ -112,173 +123,231 @@ def make_agent(config: TrainConfig, method: Method, constants: SafetyConstants) 
         raise ValueError(
             f"{method.name} needs gamma < 1 for its absorbing violation cost, got {config.gamma}"
         )
-    actor = Actor(hidden=config.hidden, action_size=int(constants.low.shape[0]))
-    critic = TwinCritic(hidden=config.hidden)
-    actor_opt = optax.adam(config.actor_lr)
-    critic_opt = optax.adam(config.critic_lr)
-    alpha_opt = optax.adam(config.alpha_lr)
     m = int(constants.low.shape[0])
-    target_entropy = -float(m) if config.target_entropy is None else config.target_entropy
-    c = constants
+    parts = AgentParts(
+        config=config,
+        method=method,
+        constants=constants,
+        actor=Actor(hidden=config.hidden, action_size=m),
+        critic=TwinCritic(hidden=config.hidden),
+        actor_opt=optax.adam(config.actor_lr),
+        critic_opt=optax.adam(config.critic_lr),
+        alpha_opt=optax.adam(config.alpha_lr),
+        target_entropy=-float(m) if config.target_entropy is None else config.target_entropy,
+    )
+    return Agent(
+        actor=parts.actor,
+        critic=parts.critic,
+        init=partial(init_agent, parts),
+        draw=partial(draw_action, parts),
+        update=partial(update_agent, parts),
+    )
 
-    def init(key: jax.Array, obs_size: int, action_size: int) -> AgentState:
-        """Fresh parameters. key: PRNG key; sizes of one observation and one action."""
-        k_actor, k_critic = jax.random.split(key)
-        obs = jnp.zeros((obs_size,), jnp.float32)
-        act = jnp.zeros((action_size,), jnp.float32)
-        actor_params = actor.init(k_actor, obs)
-        critic_params = critic.init(k_critic, obs, act)
-        log_alpha = jnp.log(jnp.float32(config.alpha))
-        cost_fields: dict[str, Any] = {}
+
+def init_agent(parts: AgentParts, key: jax.Array, obs_size: int, action_size: int) -> AgentState:
+    """Fresh parameters. key: PRNG key; sizes of one observation and one action."""
+    k_actor, k_critic = jax.random.split(key)
+    obs = jnp.zeros((obs_size,), jnp.float32)
+    act = jnp.zeros((action_size,), jnp.float32)
+    actor_params = parts.actor.init(k_actor, obs)
+    critic_params = parts.critic.init(k_critic, obs, act)
+    log_alpha = jnp.log(jnp.float32(parts.config.alpha))
+    cost_fields: dict[str, Any] = {}
+    if parts.method.cost_critic:
+        # Its own key (folded in), so the reward critic's initialisation is unchanged.
+        cost_params = parts.critic.init(jax.random.fold_in(k_critic, 1), obs, act)
+        cost_fields = dict(
+            cost_critic_params=cost_params,
+            target_cost_critic_params=cost_params,
+            cost_critic_opt_state=parts.critic_opt.init(cost_params),
+        )
+    return AgentState(
+        actor_params=actor_params,
+        critic_params=critic_params,
+        target_critic_params=critic_params,
+        actor_opt_state=parts.actor_opt.init(actor_params),
+        critic_opt_state=parts.critic_opt.init(critic_params),
+        log_alpha=log_alpha,
+        alpha_opt_state=parts.alpha_opt.init(log_alpha),
+        method_state=parts.method.init_state(),
+        **cost_fields,
+    )
+
+
+def draw_action(
+    parts: AgentParts,
+    actor_params: Any,
+    obs: jax.Array,
+    safety_state: jax.Array,
+    key: jax.Array,
+    deterministic: bool | jax.Array = False,
+    method_state: Any = None,
+    progress: jax.Array | float = 0.0,
+) -> tuple[jax.Array, jax.Array, dict[str, jax.Array]]:
+    """The method's policy: obs (..., d) as the networks see it, safety_state (..., n) ->
+    (action (..., m), logp (...), extras). method_state defaults to its initial value."""
+    c = parts.constants
+    mean, log_std, temp_head = parts.actor.apply(actor_params, obs)
+    a_theta, log_prob = squashed_gaussian(mean, log_std, key, c.low, c.high, deterministic)
+    return parts.method.act(a_theta, log_prob, safety_state, temp_head, c, method_state, progress)
+
+
+def q_values(parts: AgentParts, critic_params: Any, obs: jax.Array, action: jax.Array) -> jax.Array:
+    """(2, ...) both twins' Q for obs (..., d) and physical actions (..., m)."""
+    return parts.critic.apply(critic_params, obs, normalise_action(action, parts.constants))
+
+
+def gradient_step(
+    loss_fn: Callable,
+    params: Any,
+    optimizer: optax.GradientTransformation,
+    opt_state: Any,
+    has_aux: bool = False,
+) -> tuple[Any, Any, Any]:
+    """One optimiser step down ``loss_fn`` at ``params``: (new params, new optimiser state,
+    the loss's value, with its aux output when ``has_aux``)."""
+    value, grads = jax.value_and_grad(loss_fn, has_aux=has_aux)(params)
+    updates, opt_state = optimizer.update(grads, opt_state, params)
+    return optax.apply_updates(params, updates), opt_state, value
+
+
+def critic_step(
+    parts: AgentParts,
+    params: Any,
+    opt_state: Any,
+    batch: Transition,
+    target: jax.Array,
+) -> tuple[Any, Any, jax.Array]:
+    """Regress a twin critic's Q(obs, action) of ``batch`` on ``target`` (B,): its new params,
+    optimiser state and loss. Used for the reward critic and the cost critic alike."""
+
+    def loss(p: Any) -> jax.Array:
+        return twin_regression_loss(q_values(parts, p, batch.obs, batch.action), target)
+
+    return gradient_step(loss, params, parts.critic_opt, opt_state)
+
+
+def cost_critic_step(
+    parts: AgentParts, state: AgentState, batch: Transition, next_action: jax.Array
+) -> tuple[dict[str, Any], jax.Array]:
+    """The cost critic's step (its fields of the new AgentState, and its loss); no fields and
+    a zero loss for methods without one."""
+    if not parts.method.cost_critic:
+        return {}, jnp.float32(0.0)
+    gamma = parts.config.gamma
+    qc_next = jnp.mean(
+        q_values(parts, state.target_cost_critic_params, batch.next_obs, next_action), 0
+    )
+    target = jax.lax.stop_gradient(cost_critic_target(batch.cost, batch.discount, qc_next, gamma))
+    params, opt_state, loss = critic_step(
+        parts, state.cost_critic_params, state.cost_critic_opt_state, batch, target
+    )
+    fields = dict(
+        cost_critic_params=params,
+        target_cost_critic_params=optax.incremental_update(
+            params, state.target_cost_critic_params, parts.config.tau
+        ),
+        cost_critic_opt_state=opt_state,
+    )
+    return fields, loss
+
+
+def actor_step(
+    parts: AgentParts,
+    state: AgentState,
+    batch: Transition,
+    key: jax.Array,
+    progress: jax.Array | float,
+    critic_params: Any,
+    cost_critic_params: Any,
+) -> tuple[Any, Any, jax.Array, tuple]:
+    """The actor's step on the updated critics: new params, optimiser state, loss and
+    (log_prob (B,), the policy's extras, the cost critic's value (B,) or zeros)."""
+    method, alpha = parts.method, jnp.exp(state.log_alpha)
+    cost_weight = jax.lax.stop_gradient(method.cost_weight(state.method_state))
+
+    def loss(params: Any) -> tuple[jax.Array, tuple]:
+        action, log_prob, extras = draw_action(
+            parts, params, batch.obs, batch.safety_state, key, False, state.method_state, progress
+        )
+        q = jnp.min(q_values(parts, critic_params, batch.obs, action), 0)
         if method.cost_critic:
-            # Its own key (folded in), so the reward critic's initialisation is unchanged.
-            cost_params = critic.init(jax.random.fold_in(k_critic, 1), obs, act)
-            cost_fields = dict(
-                cost_critic_params=cost_params,
-                target_cost_critic_params=cost_params,
-                cost_critic_opt_state=critic_opt.init(cost_params),
-            )
-        return AgentState(
-            actor_params=actor_params,
-            critic_params=critic_params,
-            target_critic_params=critic_params,
-            actor_opt_state=actor_opt.init(actor_params),
-            critic_opt_state=critic_opt.init(critic_params),
-            log_alpha=log_alpha,
-            alpha_opt_state=alpha_opt.init(log_alpha),
-            method_state=method.init_state(),
-            **cost_fields,
-        )
+            qc = jnp.mean(q_values(parts, cost_critic_params, batch.obs, action), 0)
+            return actor_objective(log_prob, q, alpha, qc, cost_weight), (log_prob, extras, qc)
+        qc = jnp.zeros(action.shape[:-1], action.dtype)
+        return actor_objective(log_prob, q, alpha), (log_prob, extras, qc)
 
-    def draw(
-        actor_params: Any,
-        obs: jax.Array,
-        safety_state: jax.Array,
-        key: jax.Array,
-        deterministic: bool | jax.Array = False,
-        method_state: Any = None,
-        progress: jax.Array | float = 0.0,
-    ) -> tuple[jax.Array, jax.Array, dict[str, jax.Array]]:
-        """The method's policy: obs (..., d) as the networks see it, safety_state (..., n) ->
-        (action (..., m), logp (...), extras). method_state defaults to its initial value."""
-        mean, log_std, temp_head = actor.apply(actor_params, obs)
-        a_theta, log_prob = squashed_gaussian(mean, log_std, key, c.low, c.high, deterministic)
-        return method.act(a_theta, log_prob, safety_state, temp_head, c, method_state, progress)
+    params, opt_state, (value, aux) = gradient_step(
+        loss, state.actor_params, parts.actor_opt, state.actor_opt_state, has_aux=True
+    )
+    return params, opt_state, value, aux
 
-    def q_values(critic_params: Any, obs: jax.Array, action: jax.Array) -> jax.Array:
-        return critic.apply(critic_params, obs, normalise_action(action, c))
 
-    def update(
-        state: AgentState, batch: Transition, key: jax.Array, progress: jax.Array | float = 0.0
-    ) -> tuple[AgentState, UpdateInfo]:
-        """One SAC step on a batch (leading axis B). Critic (and cost critic) first, then actor
-        on the new critics, then alpha and the method's state. progress: () in [0, 1]."""
-        k_next, k_pi = jax.random.split(key)
-        alpha = jnp.exp(state.log_alpha)
-        ms = state.method_state
+def alpha_step(parts: AgentParts, state: AgentState, log_prob: jax.Array) -> tuple[Any, Any]:
+    """(log_alpha, its optimiser state) after one step toward the target entropy, or as they
+    were when ``config.autotune_alpha`` is off. log_prob: (B,) of the actor's fresh actions."""
+    if not parts.config.autotune_alpha:
+        return state.log_alpha, state.alpha_opt_state
+    grad = log_alpha_gradient(log_prob, parts.target_entropy)
+    updates, opt_state = parts.alpha_opt.update(grad, state.alpha_opt_state)
+    return optax.apply_updates(state.log_alpha, updates), opt_state
 
-        next_action, next_log_prob, _ = draw(
-            state.actor_params, batch.next_obs, batch.next_safety_state, k_next, False, ms, progress
-        )
-        q_next = jnp.min(q_values(state.target_critic_params, batch.next_obs, next_action), 0)
-        target = batch.reward + config.gamma * batch.discount * (q_next - alpha * next_log_prob)
-        target = jax.lax.stop_gradient(target)
 
-        def critic_loss_fn(params: Any) -> jax.Array:
-            q = q_values(params, batch.obs, batch.action)  # (2, B)
-            return 0.5 * jnp.sum(jnp.mean((q - target[None]) ** 2, axis=1))
-
-        critic_loss, critic_grads = jax.value_and_grad(critic_loss_fn)(state.critic_params)
-        critic_updates, critic_opt_state = critic_opt.update(
-            critic_grads, state.critic_opt_state, state.critic_params
-        )
-        critic_params = optax.apply_updates(state.critic_params, critic_updates)
-
-        cost_fields: dict[str, Any] = {}
-        cost_critic_loss = jnp.float32(0.0)
-        cost_weight = jax.lax.stop_gradient(method.cost_weight(ms))
-        if method.cost_critic:
-            qc_next = jnp.mean(
-                q_values(state.target_cost_critic_params, batch.next_obs, next_action), 0
-            )
-            cost_target = jax.lax.stop_gradient(
-                cost_critic_target(batch.cost, batch.discount, qc_next, config.gamma)
-            )
-
-            def cost_loss_fn(params: Any) -> jax.Array:
-                qc = q_values(params, batch.obs, batch.action)
-                return 0.5 * jnp.sum(jnp.mean((qc - cost_target[None]) ** 2, axis=1))
-
-            cost_critic_loss, cost_grads = jax.value_and_grad(cost_loss_fn)(
-                state.cost_critic_params
-            )
-            cost_updates, cost_opt_state = critic_opt.update(
-                cost_grads, state.cost_critic_opt_state, state.cost_critic_params
-            )
-            cost_params = optax.apply_updates(state.cost_critic_params, cost_updates)
-            cost_fields = dict(
-                cost_critic_params=cost_params,
-                target_cost_critic_params=optax.incremental_update(
-                    cost_params, state.target_cost_critic_params, config.tau
-                ),
-                cost_critic_opt_state=cost_opt_state,
-            )
-
-        def cost_value(action: jax.Array) -> jax.Array:
-            if not method.cost_critic:
-                return jnp.zeros(action.shape[:-1], action.dtype)
-            return jnp.mean(q_values(cost_fields["cost_critic_params"], batch.obs, action), 0)
-
-        def actor_loss_fn(params: Any) -> tuple[jax.Array, tuple]:
-            action, log_prob, extras = draw(
-                params, batch.obs, batch.safety_state, k_pi, False, ms, progress
-            )
-            q = jnp.min(q_values(critic_params, batch.obs, action), 0)
-            loss = alpha * log_prob - q
-            qc = cost_value(action)
-            if method.cost_critic:
-                loss = loss + cost_weight * qc
-            return jnp.mean(loss), (log_prob, extras, qc)
-
-        (actor_loss, (log_prob, pi_extras, pi_cost)), actor_grads = jax.value_and_grad(
-            actor_loss_fn, has_aux=True
-        )(state.actor_params)
-        actor_updates, actor_opt_state = actor_opt.update(
-            actor_grads, state.actor_opt_state, state.actor_params
-        )
-        actor_params = optax.apply_updates(state.actor_params, actor_updates)
-
-        log_alpha, alpha_opt_state = state.log_alpha, state.alpha_opt_state
-        if config.autotune_alpha:
-            entropy_gap = jax.lax.stop_gradient(jnp.mean(log_prob) + target_entropy)
-            alpha_grad = -entropy_gap  # d/dlog_alpha of -log_alpha * (log_prob + target)
-            alpha_updates, alpha_opt_state = alpha_opt.update(alpha_grad, alpha_opt_state)
-            log_alpha = optax.apply_updates(log_alpha, alpha_updates)
-
-        target_critic_params = optax.incremental_update(
+def update_agent(
+    parts: AgentParts,
+    state: AgentState,
+    batch: Transition,
+    key: jax.Array,
+    progress: jax.Array | float = 0.0,
+) -> tuple[AgentState, UpdateInfo]:
+    """One SAC step on a batch (leading axis B). Critic (and cost critic) first, then actor
+    on the new critics, then alpha and the method's state. progress: () in [0, 1]."""
+    config, ms = parts.config, state.method_state
+    k_next, k_pi = jax.random.split(key)
+    alpha = jnp.exp(state.log_alpha)
+    next_action, next_log_prob, _ = draw_action(
+        parts,
+        state.actor_params,
+        batch.next_obs,
+        batch.next_safety_state,
+        k_next,
+        False,
+        ms,
+        progress,
+    )
+    q_next = jnp.min(q_values(parts, state.target_critic_params, batch.next_obs, next_action), 0)
+    target = soft_td_target(
+        batch.reward, batch.discount, q_next, next_log_prob, alpha, config.gamma
+    )
+    critic_params, critic_opt_state, critic_loss = critic_step(
+        parts, state.critic_params, state.critic_opt_state, batch, target
+    )
+    cost_fields, cost_critic_loss = cost_critic_step(parts, state, batch, next_action)
+    actor_params, actor_opt_state, actor_loss, (log_prob, pi_extras, pi_cost) = actor_step(
+        parts, state, batch, k_pi, progress, critic_params, cost_fields.get("cost_critic_params")
+    )
+    log_alpha, alpha_opt_state = alpha_step(parts, state, log_prob)
+    context = MethodContext(
+        q=lambda action: jnp.min(q_values(parts, critic_params, batch.obs, action), 0),
+        a_theta=jax.lax.stop_gradient(pi_extras["a_theta"]),
+        a_safe=jax.lax.stop_gradient(pi_extras["a_safe"]),
+        e=batch.safety_state,
+        cost_value=jax.lax.stop_gradient(pi_cost),
+        progress=jnp.asarray(progress, jnp.float32),
+        gamma=config.gamma,
+    )
+    new_state = AgentState(
+        actor_params=actor_params,
+        critic_params=critic_params,
+        target_critic_params=optax.incremental_update(
             critic_params, state.target_critic_params, config.tau
-        )
-        context = MethodContext(
-            q=lambda action: jnp.min(q_values(critic_params, batch.obs, action), 0),
-            a_theta=jax.lax.stop_gradient(pi_extras["a_theta"]),
-            a_safe=jax.lax.stop_gradient(pi_extras["a_safe"]),
-            e=batch.safety_state,
-            cost_value=jax.lax.stop_gradient(pi_cost),
-            progress=jnp.asarray(progress, jnp.float32),
-            gamma=config.gamma,
-        )
-        new_state = AgentState(
-            actor_params=actor_params,
-            critic_params=critic_params,
-            target_critic_params=target_critic_params,
-            actor_opt_state=actor_opt_state,
-            critic_opt_state=critic_opt_state,
-            log_alpha=log_alpha,
-            alpha_opt_state=alpha_opt_state,
-            method_state=method.update_state(ms, context),
-            **cost_fields,
-        )
-        info = UpdateInfo(critic_loss, actor_loss, alpha, -jnp.mean(log_prob), cost_critic_loss)
-        return new_state, info
-
-    return Agent(actor=actor, critic=critic, init=init, draw=draw, update=update)
+        ),
+        actor_opt_state=actor_opt_state,
+        critic_opt_state=critic_opt_state,
+        log_alpha=log_alpha,
+        alpha_opt_state=alpha_opt_state,
+        method_state=parts.method.update_state(ms, context),
+        **cost_fields,
+    )
+    info = UpdateInfo(critic_loss, actor_loss, alpha, -jnp.mean(log_prob), cost_critic_loss)
+    return new_state, info

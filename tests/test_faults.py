@@ -320,3 +320,15 @@ def test_the_cache_loads_harmless_native_notes_are_dropped_and_all_else_passes(e
         assert "Fatal Python error: Segmentation fault" in quiet.stderr, quiet.stderr
     else:
         assert quiet.returncode == 0 and len(lines) == 4, quiet.stderr
+
+
+def test_the_stop_line_says_what_is_kept_and_what_is_trained_again():
+    from autosafe_jax.stop import stopped_text
+
+    early = stopped_text("[glucose/sac]", signal.SIGINT, 0, 500, None)
+    assert "inside chunk 0 (steps 0-500), which will be trained again" in early
+    assert early.endswith("the run keeps no checkpoint yet")
+    later = stopped_text("[glucose/sac]", signal.SIGTERM, 3, 500, 2)
+    assert "inside chunk 3 (steps 1500-2000)" in later and later.endswith("checkpoint of chunk 2")
+    done = stopped_text("[glucose/sac]", signal.SIGTERM, 3, 500, 3)
+    assert done.endswith("after checkpointing chunk 3; nothing is lost")
