@@ -3,7 +3,9 @@
 The pinned file holds every metric of the chunk (exact float32 values) and a SHA-256 of the
 whole final TrainState, taken from the code before a refactor; the test recomputes them. A
 change that is meant to change the numbers rewrites the file on purpose, with the reason in
-its commit: ``python -m tests.test_pinned --write``.
+its commit: ``python -m tests.test_pinned --write``. XLA's CPU code depends on the instruction
+set, so the bits hold on the kind of CPU that wrote the file (its ``host_fingerprint``); on
+another the metrics are compared to 1e-3 and the state digest is not.
 """
 
 from __future__ import annotations
@@ -18,6 +20,7 @@ import numpy as np
 import pytest
 
 from autosafe_jax.config import smoke_config
+from autosafe_jax.runner import host_fingerprint
 from autosafe_jax.train import make_train
 
 PINNED = Path(__file__).parent / "data" / "pinned_cartpole.json"
@@ -43,15 +46,22 @@ def chunk_fingerprint(method: str) -> dict:
 
 @pytest.mark.parametrize("method", METHODS)
 def test_a_short_run_gives_the_pinned_numbers(method):
-    pinned = json.loads(PINNED.read_text())[method]
+    saved = json.loads(PINNED.read_text())
+    pinned, exact = saved["methods"][method], saved["host"] == host_fingerprint()
     now = chunk_fingerprint(method)
-    for name, values in pinned["metrics"].items():
-        got = now["metrics"].get(name)
-        assert got == values, f"{method} {name}: {got} != pinned {values}"
     assert now["metrics"].keys() == pinned["metrics"].keys()
-    assert now["state_sha256"] == pinned["state_sha256"], f"{method}: the final state moved"
+    for name, values in pinned["metrics"].items():
+        got = now["metrics"][name]
+        if exact:
+            assert got == values, f"{method} {name}: {got} != pinned {values}"
+        else:
+            as_float = [float.fromhex(v) for v in got], [float.fromhex(v) for v in values]
+            np.testing.assert_allclose(*as_float, rtol=1e-3, atol=1e-6, err_msg=name)
+    if exact:
+        assert now["state_sha256"] == pinned["state_sha256"], f"{method}: the final state moved"
 
 
 if __name__ == "__main__" and sys.argv[1:] == ["--write"]:
-    PINNED.write_text(json.dumps({m: chunk_fingerprint(m) for m in METHODS}, indent=1) + "\n")
+    methods = {m: chunk_fingerprint(m) for m in METHODS}
+    PINNED.write_text(json.dumps({"host": host_fingerprint(), "methods": methods}, indent=1))
     print(f"wrote {PINNED}")
