@@ -4,8 +4,8 @@ After a checkpoint is written, ``write_digest`` records the SHA-256 of every fil
 directory (``<checkpoints>/<step>/digest.json``: the array files orbax wrote hold every leaf of
 the state, the policy and the metadata). Before a checkpoint is used, ``verify_digest`` checks
 the files against it, so flipped bytes, a truncated or missing file, or a cut metadata file are
-found before they reach training. ``usable_steps`` lists the steps newest first, each with the
-reason it cannot be used, if any.
+found before they reach training. ``usable_steps`` lists the steps newest first, each as a
+``Verdict``: whether it may be used, and what is wrong with it, if anything.
 """
 
 from __future__ import annotations
@@ -13,8 +13,19 @@ from __future__ import annotations
 import hashlib
 import json
 from pathlib import Path
+from typing import NamedTuple
 
 DIGEST_NAME = "digest.json"
+UNVERIFIED = "unverified: it has no digest.json (written before checkpoint digests)"
+
+
+class Verdict(NamedTuple):
+    """One checkpoint step: ``usable`` when its files match their digest or it predates
+    digests (then ``problem`` is ``UNVERIFIED``); ``problem`` None when it verified."""
+
+    step: int
+    usable: bool
+    problem: str | None
 
 
 def file_digests(step_dir: Path) -> dict[str, str]:
@@ -46,7 +57,7 @@ def verify_digest(step_dir: Path) -> str | None:
     try:
         recorded = json.loads((step_dir / DIGEST_NAME).read_text())["files"]
     except FileNotFoundError:
-        return "unverified: it has no digest.json (written before checkpoint digests)"
+        return UNVERIFIED
     except (OSError, ValueError, KeyError, TypeError) as error:
         return f"its digest.json is damaged ({error})"
     found = file_digests(step_dir)
@@ -59,9 +70,22 @@ def verify_digest(step_dir: Path) -> str | None:
     return None
 
 
-def usable_steps(directory: Path, steps: list[int]) -> list[tuple[int, str | None]]:
-    """``steps`` newest first, each with ``verify_digest``'s verdict on ``directory/<step>``."""
-    return [(step, verify_digest(directory / str(step))) for step in sorted(steps, reverse=True)]
+def usable_steps(directory: Path, steps: list[int]) -> list[Verdict]:
+    """``steps`` newest first, each with the ``Verdict`` of ``verify_digest`` on
+    ``directory/<step>``."""
+    verdicts = []
+    for step in sorted(steps, reverse=True):
+        problem = verify_digest(directory / str(step))
+        verdicts.append(Verdict(step, problem in (None, UNVERIFIED), problem))
+    return verdicts
 
 
-__all__ = ["DIGEST_NAME", "file_digests", "usable_steps", "verify_digest", "write_digest"]
+__all__ = [
+    "DIGEST_NAME",
+    "UNVERIFIED",
+    "Verdict",
+    "file_digests",
+    "usable_steps",
+    "verify_digest",
+    "write_digest",
+]

@@ -47,11 +47,11 @@ from autosafe_jax.runner import (
     record_chunk,
     restore_checkpoint,
     seed_keys,
-    timed_chunk,
+    train_chunks,
     usable_checkpoint,
     write_done,
 )
-from autosafe_jax.stop import RunInterrupted, stopped_text, uninterrupted
+from autosafe_jax.stop import uninterrupted
 from autosafe_jax.train import TrainState, make_train
 
 
@@ -305,34 +305,28 @@ def train_grid(
     shown = dataclasses.replace(base, method=name, seeds=parallel.runs)
     progress = InChunkProgress(shown, log, later_seed_steps)
     progress.start(first_chunk * base.chunk_steps)
-    chunk_s: list[float] = []
-    last = last_chunk(base, first_chunk, max_chunks)
-    chunk = first_chunk
-    try:
-        for chunk in range(first_chunk, last):
-            state, metrics, seconds = timed_chunk(program, state, progress)
-            chunk_s.append(seconds)
-            rate = parallel.runs * base.chunk_steps / chunk_s[-1]
-            with uninterrupted():  # every member keeps the chunk, or none does
-                for m, (config, run_dir) in enumerate(zip(configs, run_dirs, strict=True)):
-                    rows = record_chunk(
-                        config,
-                        run_dir,
-                        managers[m],
-                        chunk,
-                        parallel.member_state(state, m),
-                        member_metrics(parallel, metrics, m),
-                        histories[m],
-                        config.seeds,
-                    )
-                    log(progress_line(config, rows, rate, later_seed_steps, program=shown))
-    except RunInterrupted as stop:
-        saved = managers[-1].latest_step()
-        for manager in managers:
-            manager.close()
-        where = stopped_text(label, stop.signum, chunk, base.chunk_steps, saved)
-        raise RunInterrupted(stop.signum, where) from None
-    if last == base.num_chunks:
+
+    def keep(chunk: int, state: TrainState, metrics: dict, seconds: float) -> None:
+        rate = parallel.runs * base.chunk_steps / seconds
+        with uninterrupted():  # every member keeps the chunk, or none does
+            for m, (config, run_dir) in enumerate(zip(configs, run_dirs, strict=True)):
+                rows = record_chunk(
+                    config,
+                    run_dir,
+                    managers[m],
+                    chunk,
+                    parallel.member_state(state, m),
+                    member_metrics(parallel, metrics, m),
+                    histories[m],
+                    config.seeds,
+                )
+                log(progress_line(config, rows, rate, later_seed_steps, program=shown))
+
+    chunks = range(first_chunk, last_chunk(base, first_chunk, max_chunks))
+    chunk_s = train_chunks(
+        program, state, chunks, progress, keep, managers, label, base.chunk_steps
+    )
+    if chunks.stop == base.num_chunks:
         steps = parallel.runs * base.chunk_steps
         for run_dir in run_dirs:
             write_done(run_dir / "done.json", compile_s, chunk_s, steps, parallel.num_devices, name)

@@ -101,10 +101,10 @@ def newest_verified_step(manager: ocp.CheckpointManager) -> int:
     verdicts = usable_steps(directory, list(manager.all_steps()))
     if not verdicts:
         raise FileNotFoundError(f"{directory.parent} has no checkpoint yet")
-    for step, problem in verdicts:
-        if problem is None or problem.startswith("unverified"):
-            return step
-    reasons = "; ".join(f"checkpoint {step}: {problem}" for step, problem in verdicts)
+    for verdict in verdicts:
+        if verdict.usable:
+            return verdict.step
+    reasons = "; ".join(f"checkpoint {v.step}: {v.problem}" for v in verdicts)
     raise ValueError(f"no checkpoint in {directory} verifies ({reasons})")
 
 

@@ -466,28 +466,54 @@ def train_run(
     )
     progress = InChunkProgress(config, log, later_seed_steps)
     progress.start(first_chunk * config.chunk_steps)
-    chunk_s: list[float] = []
-    last = last_chunk(config, first_chunk, max_chunks)
-    chunk = first_chunk
-    try:
-        for chunk in range(first_chunk, last):
-            state, metrics, seconds = timed_chunk(compiled, state, progress)
-            chunk_s.append(seconds)
-            rows = record_chunk(
-                config, run_dir, manager, chunk, state, metrics, history, parallel.padded
-            )
-            rate = config.seeds * config.chunk_steps / chunk_s[-1]
-            log(progress_line(config, rows, rate, later_seed_steps))
-    except RunInterrupted as stop:
-        label = f"[{config.task}/{config.method}]"
-        where = stopped_text(label, stop.signum, chunk, config.chunk_steps, manager.latest_step())
-        manager.close()
-        raise RunInterrupted(stop.signum, where) from None
-    if last == config.num_chunks:
+
+    def keep(chunk: int, state: TrainState, metrics: dict, seconds: float) -> None:
+        rows = record_chunk(
+            config, run_dir, manager, chunk, state, metrics, history, parallel.padded
+        )
+        rate = config.seeds * config.chunk_steps / seconds
+        log(progress_line(config, rows, rate, later_seed_steps))
+
+    chunks = range(first_chunk, last_chunk(config, first_chunk, max_chunks))
+    label = f"[{config.task}/{config.method}]"
+    chunk_s = train_chunks(
+        compiled, state, chunks, progress, keep, [manager], label, config.chunk_steps
+    )
+    if chunks.stop == config.num_chunks:
         steps = config.seeds * config.chunk_steps
         write_done(done_path, compile_s, chunk_s, steps, parallel.num_devices)
     manager.close()
     return history
+
+
+def train_chunks(
+    program: SegmentedChunk,
+    state: TrainState,
+    chunks: range,
+    progress: Callable[[TrainState], None],
+    keep: Callable[[int, TrainState, dict, float], None],
+    managers: list[ocp.CheckpointManager],
+    label: str,
+    chunk_steps: int,
+) -> list[float]:
+    """Train ``chunks`` of ``program`` from ``state`` (``progress`` between segments), handing
+    each to ``keep(chunk, state, host metrics, seconds)``; returns each chunk's seconds. On a
+    stop signal the ``managers`` are closed and ``RunInterrupted`` says where ``label`` stopped
+    (the last manager's newest checkpoint: a grid's members save together)."""
+    chunk_s: list[float] = []
+    chunk = chunks.start
+    try:
+        for chunk in chunks:
+            state, metrics, seconds = timed_chunk(program, state, progress)
+            chunk_s.append(seconds)
+            keep(chunk, state, metrics, seconds)
+    except RunInterrupted as stop:
+        saved = managers[-1].latest_step()
+        for manager in managers:
+            manager.close()
+        where = stopped_text(label, stop.signum, chunk, chunk_steps, saved)
+        raise RunInterrupted(stop.signum, where) from None
+    return chunk_s
 
 
 def timed_chunk(
@@ -535,8 +561,8 @@ def usable_checkpoint(
     ``DamagedFileError`` naming them."""
     directory = Path(str(manager.directory))
     verdicts = usable_steps(directory, list(manager.all_steps()))
-    for step, problem in verdicts:
-        if problem is None or problem.startswith("unverified"):
+    for step, usable, problem in verdicts:
+        if usable:
             if problem is not None:
                 log(f"{label} checkpoint {step} in {directory} is {problem}; using it")
             return step

@@ -229,14 +229,14 @@ def env_transition(
 def learn(
     parts: RunParts,
     ts: TrainState,
-    key: jax.Array,
+    k_sample: jax.Array,
+    k_update: jax.Array,
     warming_up: jax.Array,
     progress: jax.Array,
 ) -> tuple[AgentState, Any, jax.Array]:
-    """One update on a batch from the ring, kept only once warm-up is over and the ring can
-    fill a batch: (agent state, the update's info, learning ())."""
+    """One update on a batch from the ring (drawn with ``k_sample``), kept only once warm-up
+    is over and the ring can fill a batch: (agent state, the update's info, learning ())."""
     config = parts.config
-    k_sample, k_update = key
     batch = replay.sample(ts.buffer, k_sample, config.batch_size)
     learning = jnp.logical_and(~warming_up, replay.can_sample(ts.buffer, config.batch_size))
     new_agent, info = parts.agent.update(ts.agent, batch, k_update, progress)
@@ -305,7 +305,7 @@ def one_step(
         staged,
         transition,
     )
-    agent_state, info, learning = learn(parts, ts, (k_sample, k_update), warming_up, progress)
+    agent_state, info, learning = learn(parts, ts, k_sample, k_update, warming_up, progress)
     ended = next_env.done > 0.5
     episode_return = ts.episode_return + next_env.reward
     nan_step, nan_what = first_nan(ts, info, learning)
