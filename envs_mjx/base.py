@@ -9,23 +9,35 @@ Every state carries the envelope coordinates ``safety_state = s - s_star`` (in t
 the task's linear model in ``lmi/models``), a ``violation`` flag (a safety constraint is broken:
 the episode terminates, no bootstrap) and a ``truncation`` flag (time limit: the critic
 bootstraps). ``done = max(violation, truncation)``.
+
+``metrics`` and ``info`` are shared with wrappers (Brax's ``EpisodeWrapper``, ``EvalWrapper``
+and ``AutoResetWrapper`` keep their own keys there): a task's ``step`` updates its own keys into
+the incoming dicts with ``with_own_keys`` and leaves every other key as it came, so the pytree a
+wrapper's ``lax.scan`` carries keeps its structure.
 """
 
 from __future__ import annotations
 
 import abc
+import functools
 from typing import Any, ClassVar
 
 import jax
 import jax.numpy as jnp
 import numpy as np
-from brax.envs.base import Env
+from brax.base import Base
+from brax.envs.base import Env, Wrapper
 from flax import struct
 
 
 @struct.dataclass
-class EnvState:
+class EnvState(Base):
     """One environment's state (unbatched shapes; vmap adds a leading axis).
+
+    A drop-in for ``brax.envs.base.State``: the same attributes (``pipeline_state``, ``obs``,
+    ``reward``, ``done``, ``metrics``, ``info``) and tree methods (``brax.base.Base``), plus the
+    safety fields. It does not subclass ``State`` because that would move the extra fields
+    after ``info`` and so reorder the pytree leaves (checkpoints and pinned digests hash them).
 
     Attributes:
       pipeline_state: physics state: a flat array for the ODE tasks, ``mjx.Data`` for MJX tasks.
@@ -52,27 +64,62 @@ class EnvState:
     info: dict[str, Any] = struct.field(default_factory=dict)
 
 
+def with_own_keys(
+    state: EnvState,
+    metrics: dict[str, jax.Array] | None = None,
+    info: dict[str, Any] | None = None,
+) -> EnvState:
+    """``state`` with ``metrics`` and ``info`` updated into (fresh copies of) its dicts.
+
+    The one way a task or wrapper writes the keys it owns: every key it does not name (one a
+    wrapper added, e.g. Brax's ``metrics["reward"]`` or ``info["steps"]``) survives unchanged.
+    Shapes are whatever the entries have (unbatched or batched alike).
+    """
+    return state.replace(
+        metrics={**state.metrics, **(metrics or {})}, info={**state.info, **(info or {})}
+    )
+
+
 class SafeEnv(Env, abc.ABC):
     """Base class of every task.
 
-    Subclasses set ``name``, ``params_type`` and ``model_name`` and implement ``reset``/``step``.
+    Subclasses set ``name`` and ``params_type``, implement ``reset``/``step`` and the action
+    limits, and either set ``model_name`` (a model shipped in ``lmi/models``) or pass their
+    ``lmi.LinearModel`` to ``__init__`` (a task of the user's own: docs/adding-a-task.md).
     Attributes available on every instance:
       params: the task's default parameters (``params_type`` instance).
+      model: the task's linear model (its ``s_star``, ``a_star`` and safety rows).
       action_low, action_high: (m,) float32 numpy action limits in physical units.
       s_star, a_star: (n,), (m,) float32 numpy equilibrium of the linear model.
+    ``observation_size`` and ``action_size`` are read off ``reset`` and the action limits.
     """
 
     name: ClassVar[str]
     params_type: ClassVar[type]
-    model_name: ClassVar[str]
+    model_name: ClassVar[str | None] = None
 
-    def __init__(self, params: Any) -> None:
+    def __init__(self, params: Any, model: Any = None) -> None:
         from lmi.models import load_model  # numpy only; no cvxpy import
 
+        if model is None and self.model_name is None:
+            raise TypeError(
+                f"{type(self).__name__}: give the task's lmi.LinearModel (model=...) or set "
+                "model_name to a model in lmi/models"
+            )
         self.params = params
-        self.model = load_model(self.model_name)
+        self.model = load_model(self.model_name) if model is None else model
         self.s_star = np.asarray(self.model.s_star, dtype=np.float32)
         self.a_star = np.asarray(self.model.a_star, dtype=np.float32)
+
+    @functools.cached_property
+    def observation_size(self) -> int:
+        """Length of the observation ``reset`` returns (traced for its shape, not run)."""
+        return int(jax.eval_shape(self.reset, jax.random.PRNGKey(0)).obs.shape[-1])
+
+    @property
+    def action_size(self) -> int:
+        """m, the length of the action (from the action limits)."""
+        return int(np.asarray(self.action_low).shape[-1])
 
     @property
     @abc.abstractmethod
@@ -107,8 +154,8 @@ class SafeEnv(Env, abc.ABC):
         """Advance one control step. action: (m,) in physical units (clipped to the limits)."""
 
 
-class AutoResetWrapper(Env):
-    """Resets an episode as soon as it ends, for training.
+class AutoResetWrapper(Wrapper):
+    """Resets an episode as soon as it ends, for training (a ``brax.envs.base.Wrapper``).
 
     After a step that ended an episode, the returned state already holds the next episode's first
     observation, and ``info`` keeps what the transition needs:
@@ -117,46 +164,29 @@ class AutoResetWrapper(Env):
       info["final_metrics"]: the finished episode's metrics (equal to ``metrics`` when not done).
     ``reward``, ``done``, ``violation`` and ``truncation`` describe the transition that was taken,
     so a learner bootstraps from ``final_obs`` with discount ``1 - violation``.
+
+    Unlike Brax's own ``AutoResetWrapper`` (which puts back only ``pipeline_state`` and ``obs``
+    of the first reset), the whole episode state restarts from a fresh ``reset``; keys that an
+    outer wrapper keeps in ``metrics`` / ``info`` pass through unchanged. Unbatched states: vmap
+    the wrapped env for a batch.
     """
 
-    def __init__(self, env: SafeEnv) -> None:
-        self.env = env
+    env: SafeEnv
 
     def __getattr__(self, name: str) -> Any:
-        if name == "env":
+        # Before ``__init__`` has set ``env`` (unpickling, copying) there is nothing to forward to.
+        if name in ("env", "__setstate__"):
             raise AttributeError(name)
         return getattr(self.env, name)
-
-    @property
-    def observation_size(self) -> int:
-        return self.env.observation_size
-
-    @property
-    def action_size(self) -> int:
-        return self.env.action_size
-
-    @property
-    def backend(self) -> str:
-        return self.env.backend
-
-    @property
-    def unwrapped(self) -> SafeEnv:
-        return self.env
 
     def reset(self, rng: jax.Array, params: Any = None) -> EnvState:
         """Reset; the wrapper's key for later resets is split off ``rng``."""
         rng, reset_rng = jax.random.split(rng)
         state = self.env.reset(reset_rng, params)
-        info = dict(state.info)
-        info["reset_rng"] = rng
-        info["final_obs"] = state.obs
-        info["final_safety_state"] = state.safety_state
-        info["final_metrics"] = state.metrics
-        return state.replace(info=info)
+        return with_own_keys(state, info=_wrapper_info(rng, state))
 
     def step(self, state: EnvState, action: jax.Array, params: Any = None) -> EnvState:
         """Step, and where the episode ended, start a fresh one from the wrapper's key."""
-        wrapper_info = {k: state.info[k] for k in _WRAPPER_KEYS}
         # ``done`` of a just-restarted state describes the transition that ended the last
         # episode; the fresh episode is running (a done inner state would be held as terminal).
         inner = state.replace(
@@ -164,27 +194,47 @@ class AutoResetWrapper(Env):
             done=jnp.zeros_like(state.done),
         )
         after = self.env.step(inner, action, params)
-        rng, reset_rng = jax.random.split(wrapper_info["reset_rng"])
+        rng, reset_rng = jax.random.split(state.info["reset_rng"])
         fresh = self.env.reset(reset_rng, params)
-        ended = after.done > 0.5
-
-        def pick(fresh_leaf: jax.Array, after_leaf: jax.Array) -> jax.Array:
-            return jnp.where(ended, fresh_leaf, after_leaf)
-
-        restarted = after.replace(
-            pipeline_state=jax.tree.map(pick, fresh.pipeline_state, after.pipeline_state),
-            obs=pick(fresh.obs, after.obs),
-            safety_state=pick(fresh.safety_state, after.safety_state),
-            steps=pick(fresh.steps, after.steps),
-            metrics=jax.tree.map(pick, fresh.metrics, after.metrics),
-            info=jax.tree.map(pick, fresh.info, after.info),
-        )
-        info = dict(restarted.info)
-        info["reset_rng"] = rng
-        info["final_obs"] = after.obs
-        info["final_safety_state"] = after.safety_state
-        info["final_metrics"] = after.metrics
-        return restarted.replace(info=info)
+        restarted = restart_where(after.done > 0.5, fresh, after)
+        return with_own_keys(restarted, info=_wrapper_info(rng, after))
 
 
 _WRAPPER_KEYS = ("reset_rng", "final_obs", "final_safety_state", "final_metrics")
+
+
+def _wrapper_info(rng: jax.Array, state: EnvState) -> dict[str, Any]:
+    """The ``AutoResetWrapper``'s info keys: its next reset key and ``state``'s final values."""
+    return {
+        "reset_rng": rng,
+        "final_obs": state.obs,
+        "final_safety_state": state.safety_state,
+        "final_metrics": state.metrics,
+    }
+
+
+def restart_where(ended: jax.Array, fresh: EnvState, after: EnvState) -> EnvState:
+    """``after`` with the episode state replaced by ``fresh``'s where ``ended`` (() bool).
+
+    The physics, ``obs``, ``safety_state``, ``steps`` and the task's own ``metrics`` / ``info``
+    keys (those ``fresh``, a new ``reset``, has) restart; ``reward``, ``done``, ``violation``,
+    ``truncation`` and every other key keep ``after``'s values (the transition taken).
+    """
+
+    def pick(fresh_leaf: jax.Array, after_leaf: jax.Array) -> jax.Array:
+        return jnp.where(ended, fresh_leaf, after_leaf)
+
+    def picked(fresh_dict: dict[str, Any], after_dict: dict[str, Any]) -> dict[str, Any]:
+        return jax.tree.map(pick, fresh_dict, {k: after_dict[k] for k in fresh_dict})
+
+    restarted = after.replace(
+        pipeline_state=jax.tree.map(pick, fresh.pipeline_state, after.pipeline_state),
+        obs=pick(fresh.obs, after.obs),
+        safety_state=pick(fresh.safety_state, after.safety_state),
+        steps=pick(fresh.steps, after.steps),
+    )
+    return with_own_keys(
+        restarted,
+        metrics=picked(fresh.metrics, after.metrics),
+        info=picked(fresh.info, after.info),
+    )

@@ -123,14 +123,6 @@ class CartPole(SafeEnv):
     def action_high(self) -> np.ndarray:
         return np.full((1,), self.params.force_limit, np.float32)
 
-    @property
-    def observation_size(self) -> int:
-        return 9
-
-    @property
-    def action_size(self) -> int:
-        return 1
-
     def _obs(self, s: jax.Array, e: jax.Array) -> jax.Array:
         return jnp.concatenate([s[:2], jnp.sin(s[2:3]), jnp.cos(s[2:3]), s[3:4], e])
 

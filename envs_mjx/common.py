@@ -8,7 +8,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from envs_mjx.base import EnvState
+from envs_mjx.base import EnvState, with_own_keys
 
 
 def safety_rows(model: Any) -> tuple[np.ndarray, np.ndarray]:
@@ -41,6 +41,13 @@ def sample_ellipsoid(rng: jax.Array, chol_q: np.ndarray, level: jax.Array | floa
     return jnp.sqrt(level) * radius * (jnp.asarray(chol_q, dtype=jnp.float32) @ v)
 
 
+EPISODE_METRICS = ("episode_return", "episode_length")
+"""The metrics every task keeps (running totals of the episode, zero at reset)."""
+
+BRAX_AUTO_RESET_KEY = "first_obs"
+"""The ``info`` key of ``brax.envs.wrappers.training.AutoResetWrapper`` (see ``resume``)."""
+
+
 def first_state(pipeline_state: jax.Array, obs: jax.Array, e: jax.Array) -> EnvState:
     """The ``EnvState`` that starts an episode (zero reward and flags, zero metrics)."""
     zero = jnp.zeros((), jnp.float32)
@@ -53,8 +60,33 @@ def first_state(pipeline_state: jax.Array, obs: jax.Array, e: jax.Array) -> EnvS
         violation=zero,
         truncation=zero,
         steps=jnp.zeros((), jnp.int32),
-        metrics={"episode_return": zero, "episode_length": zero},
+        metrics={name: zero for name in EPISODE_METRICS},
         info={},
+    )
+
+
+def resume(state: EnvState, info_keys: tuple[str, ...] = ()) -> EnvState:
+    """``state`` with its episode counters restarted where Brax's auto-reset restarted it.
+
+    Brax's ``AutoResetWrapper`` (its ``info["first_obs"]`` marks a state it carries) puts back
+    only ``pipeline_state`` and ``obs`` and clears ``done``; ``violation`` / ``truncation`` still
+    mark the transition that ended the last episode. Such a state (ended, not done) gets
+    ``steps``, the ``EPISODE_METRICS`` and the ``info_keys`` entries (the task's own, zero at
+    reset) set to zero. Any other state, and every state without Brax's key (this project's
+    ``AutoResetWrapper`` restarts the whole state itself), comes back as it is. Unbatched.
+    """
+    if BRAX_AUTO_RESET_KEY not in state.info:
+        return state
+    ended = jnp.maximum(state.violation, state.truncation) > 0.5
+    restart = ended & (state.done < 0.5)
+
+    def zero(x: jax.Array) -> jax.Array:
+        return jnp.where(restart, jnp.zeros_like(x), x)
+
+    return with_own_keys(
+        state.replace(steps=zero(state.steps)),
+        metrics={name: zero(state.metrics[name]) for name in EPISODE_METRICS},
+        info={key: zero(state.info[key]) for key in info_keys},
     )
 
 
@@ -72,9 +104,12 @@ def transition(
 
     A finished episode is absorbing: when ``state.done`` is already set, ``state`` comes back
     unchanged with zero reward, so stepping a crashed vehicle (as an evaluation without
-    auto-reset does) never integrates a tumbling, eventually non-finite state. ``info``
-    (default ``state.info``) is the step's new info, held likewise.
+    auto-reset does) never integrates a tumbling, eventually non-finite state. ``info`` holds
+    the task's own new info entries (default none), held likewise. The task's metrics and
+    ``info`` are updated into ``state``'s dicts (``with_own_keys``): keys a wrapper keeps there
+    come back unchanged. A state an outer auto-reset restarted counts from zero (``resume``).
     """
+    state = resume(state)
     steps = state.steps + 1
     truncation = jnp.where(violated > 0.5, 0.0, (steps >= episode_length).astype(jnp.float32))
     reward = jnp.asarray(reward, jnp.float32)
@@ -91,10 +126,8 @@ def transition(
         violation=violated,
         truncation=truncation,
         steps=steps,
-        metrics=metrics,
-        info=state.info if info is None else info,
     )
-    return hold_terminal(state, after)
+    return hold_terminal(state, with_own_keys(after, metrics=metrics, info=info))
 
 
 def hold_terminal(state: EnvState, after: EnvState) -> EnvState:

@@ -124,14 +124,6 @@ class Glucose(SafeEnv):
     def action_high(self) -> np.ndarray:
         return np.full((1,), self.params.insulin_max, np.float32)
 
-    @property
-    def observation_size(self) -> int:
-        return 6
-
-    @property
-    def action_size(self) -> int:
-        return 1
-
     def _obs(self, params: GlucoseParams, ps: jax.Array, dg: jax.Array) -> jax.Array:
         e = ps[:3] - self.s_star
         raw = jnp.concatenate([jnp.stack([ps[0], dg, ps[3] - params.meal_time]), e])

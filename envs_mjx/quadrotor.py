@@ -172,14 +172,6 @@ class Quadrotor(SafeEnv):
     def action_high(self) -> np.ndarray:
         return np.full(4, self.params.f_max, dtype=np.float32)
 
-    @property
-    def observation_size(self) -> int:
-        return 24
-
-    @property
-    def action_size(self) -> int:
-        return 4
-
     def observe(self, s: jax.Array) -> tuple[jax.Array, jax.Array]:
         """Observation (24,) and envelope coordinates e (12,) of state s (12,)."""
         e = s - jnp.asarray(self.s_star)

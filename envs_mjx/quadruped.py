@@ -14,7 +14,7 @@ vx = 0.26 m/s and a level body, and turns into joint torques (trot, force QP, sw
 controller runs at the paper's 200 Hz (5 ms, ``substeps`` physics steps each); the policy acts at
 50 Hz: one ``step`` holds the action for ``action_repeat`` = 4 controller steps (ours, not the
 paper's: at 200 Hz the 0.99-discounted horizon was 0.5 s of a 15-s task and AutoSafe did not
-learn; docs/environments.md). The controller's disturbance-observer compensation (3,) is carried
+learn; docs/tasks/quadruped.md). The controller's disturbance-observer compensation (3,) is carried
 in ``info["comp"]`` (zero at reset).
 
 Task: walk to pick-up zone A, then to drop-off zone B (the package attaches when the trunk is
@@ -41,8 +41,8 @@ from flax import struct
 from mujoco import mjx
 
 from envs_mjx import quadruped_control as qc
-from envs_mjx.base import EnvState, SafeEnv
-from envs_mjx.common import first_state, safety_rows, transition, violation
+from envs_mjx.base import EnvState, SafeEnv, with_own_keys
+from envs_mjx.common import first_state, resume, safety_rows, transition, violation
 from lmi.models import quadruped as qm
 
 HFIELD_NROW = 61
@@ -234,17 +234,9 @@ class Quadruped(SafeEnv):
         return np.asarray(qm.ACC_LIMIT, dtype=np.float32)
 
     @property
-    def observation_size(self) -> int:
-        return 25
-
-    @property
     def policy_period(self) -> float:
         """s of simulated time per ``step`` (the controller period times the action repeat)."""
         return float(self.params.dt) * self.params.action_repeat
-
-    @property
-    def action_size(self) -> int:
-        return 6
 
     def reset_at(
         self, rng: jax.Array, e0: jax.Array, params: QuadrupedParams | None = None
@@ -281,7 +273,7 @@ class Quadruped(SafeEnv):
         phase = jnp.zeros((), jnp.float32)
         state = first_state(data, observe(body, e, phase, params), e)
         comp = jnp.zeros(3, jnp.float32)
-        return state.replace(info={"hfield": hfield, "phase": phase, "comp": comp})
+        return with_own_keys(state, info={"hfield": hfield, "phase": phase, "comp": comp})
 
     def reset(self, rng: jax.Array, params: QuadrupedParams | None = None) -> EnvState:
         """Start near s* (uniform noise of ``init_noise`` times the envelope half-extents)."""
@@ -342,6 +334,7 @@ class Quadruped(SafeEnv):
         """One policy step (20 ms): the clipped action (6,) held for ``action_repeat`` controller
         steps; the reward is their sum, and a violation in any of them ends the episode there."""
         params = self.params if params is None else params
+        state = resume(state, ("phase", "comp"))
         a = jnp.clip(action.astype(jnp.float32), self.action_low, self.action_high)
         zero = jnp.zeros((), jnp.float32)
         start = ControlCarry(
@@ -362,7 +355,7 @@ class Quadruped(SafeEnv):
         body = qc.body_state(carry.data.qpos, carry.data.qvel)
         e = envelope_coords(body)
         obs = observe(body, e, carry.phase, params)
-        info = {**state.info, "phase": carry.phase, "comp": carry.comp}
+        info = {"phase": carry.phase, "comp": carry.comp}
         return transition(
             state, carry.data, obs, e, carry.reward, carry.violated, params.episode_length, info
         )

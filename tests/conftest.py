@@ -5,11 +5,31 @@ Set at import, before any test module compiles; removed when the session ends.""
 from __future__ import annotations
 
 import atexit
+import os
 import shutil
 import tempfile
+
+import pytest
 
 from autosafe_jax.runner import enable_compile_cache
 
 _CACHE = tempfile.mkdtemp(prefix="autosafe-test-jax-cache-")
 atexit.register(shutil.rmtree, _CACHE, ignore_errors=True)
 enable_compile_cache(_CACHE)
+
+
+def pytest_configure(config):
+    """Register ``slow``: tests that the default run skips (``-m slow`` or AUTOSAFE_SLOW=1)."""
+    config.addinivalue_line(
+        "markers", "slow: long test, skipped unless `-m slow` (or AUTOSAFE_SLOW=1) asks for it"
+    )
+
+
+def pytest_collection_modifyitems(config, items):
+    """Skip the ``slow`` tests unless the ``-m`` expression names them or AUTOSAFE_SLOW is set."""
+    if "slow" in (config.getoption("-m") or "") or os.environ.get("AUTOSAFE_SLOW"):
+        return
+    skip = pytest.mark.skip(reason="slow: run with `-m slow` or AUTOSAFE_SLOW=1")
+    for item in items:
+        if "slow" in item.keywords:
+            item.add_marker(skip)
