@@ -47,6 +47,9 @@ def add_block(state: BufferState, items: Any) -> BufferState:
     """
     length = int(jax.tree.leaves(items)[0].shape[0])
     capacity = state.capacity
+    if capacity % length:
+        # A block across the ring's end would be moved back by dynamic_update_slice, not wrapped.
+        raise ValueError(f"a block of {length} items cannot fill a ring of {capacity} evenly")
     data = jax.tree.map(
         lambda buf, x: jax.lax.dynamic_update_slice_in_dim(buf, x, state.position, 0),
         state.data,

@@ -16,7 +16,7 @@ class TrainConfig:
     them recompiles. Every field is documented here; defaults are the paper's (Tables 1-2).
     """
 
-    task: str = "cartpole"  # envs_mjx task name
+    task: str = "cartpole"  # a registered task (autosafe_jax.tasks: the shipped four or yours)
     method: str = "autosafe"  # autosafe_jax.methods name
     seeds: int = 5  # independent seeds trained together (vmapped)
     seed: int = 0  # base seed: seed i uses PRNGKey(seed + i)
@@ -39,9 +39,10 @@ class TrainConfig:
     # samples (the quadrotor default: uniform thrusts are too violent even when blended).
     warmup_steps: int = 1_000
     warmup_actions: str = "uniform"
-    eval_every: int = 10_000  # env steps between deterministic evaluations (Table 1)
     eval_episodes: int = 5  # episodes per evaluation, run in parallel
-    chunk_steps: int = 10_000  # env steps per jitted chunk (a chunk ends with an evaluation)
+    # Env steps per jitted chunk. A chunk ends with one deterministic evaluation and one
+    # checkpoint, so this is also the evaluation period (10^4 steps, Table 1).
+    chunk_steps: int = 10_000
     # Transitions are staged and written into the replay ring in blocks of this many steps
     # (they become sampleable at the end of their block; one update per env step still holds).
     # Writing the ring once per block instead of once per step keeps XLA from copying the whole
@@ -55,17 +56,24 @@ class TrainConfig:
     t_max: float = 25.0
     min_keep: float = 1e-3  # floor on 1 - lam in the blended log-density
     env_overrides: tuple[tuple[str, Any], ...] = ()  # extra envs_mjx.make overrides
+    # Method hyperparameters (docs/methods.md); each is read only by the methods named.
+    lyapunov_weight: float = 1.0  # lyapunov: r' = r + w (V(e) - V(e')), V(e) = e'Pe
+    lam_init: float = 0.99  # adalam*: the weight on a_safe at the start of training
+    lam_final: float = 0.0  # adalam: the weight at the end (linear decay)
+    lam_exp_rate: float = 5.0  # adalam-exp: lam = lam_init exp(-rate progress)
+    lam_lr: float = 1e-3  # adalam-learned: the largest change of lam per update
+    cost_budget: float = 0.01  # lagrangian: allowed per-step rate of envelope exits
+    dual_lr: float = 3e-3  # lagrangian: dual ascent step on log(multiplier)
+    log_dual_init: float = 0.0  # lagrangian: log(multiplier) at the start
+    log_dual_min: float = -10.0  # lagrangian: log(multiplier) is kept in [min, max]
+    log_dual_max: float = 5.0
+    cbf_k: float = 0.5  # cbf: class-K gain of the barrier rows (0 < k <= 1)
 
     def __post_init__(self) -> None:
         positive = ("seeds", "total_steps", "buffer_size", "batch_size", "chunk_steps")
         for name in positive:
             if getattr(self, name) < 1:
                 raise ValueError(f"{name} must be >= 1, got {getattr(self, name)}")
-        if self.eval_every != self.chunk_steps:
-            raise ValueError(
-                f"eval_every ({self.eval_every}) must equal chunk_steps ({self.chunk_steps}): "
-                "each jitted chunk ends with one evaluation"
-            )
         if self.total_steps % self.chunk_steps:
             raise ValueError(
                 f"total_steps ({self.total_steps}) must be a multiple of chunk_steps "
@@ -88,6 +96,7 @@ class TrainConfig:
             )
         if not 0.0 < self.t_min < self.t_max:
             raise ValueError(f"need 0 < t_min < t_max, got {self.t_min}, {self.t_max}")
+        check_method_hyperparameters(self)
 
     @property
     def num_chunks(self) -> int:
@@ -115,12 +124,16 @@ class TrainConfig:
 
     @classmethod
     def from_dict(cls, d: dict[str, Any]) -> TrainConfig:
-        """Inverse of ``to_dict``; unknown keys are an error naming them."""
+        """Inverse of ``to_dict``; unknown keys are an error naming them. A config written
+        before the method hyperparameters were fields gets their defaults (the values those
+        runs used), and one with the retired ``eval_every`` (always ``chunk_steps``) loads."""
+        d = dict(d)
+        if "eval_every" in d and d.pop("eval_every") != d.get("chunk_steps", cls.chunk_steps):
+            raise ValueError("eval_every differs from chunk_steps: not a config this code wrote")
         known = {f.name for f in dataclasses.fields(cls)}
         unknown = sorted(set(d) - known)
         if unknown:
             raise ValueError(f"unknown config field(s) {unknown}; valid: {sorted(known)}")
-        d = dict(d)
         if "hidden" in d:
             d["hidden"] = tuple(d["hidden"])
         if "env_overrides" in d:
@@ -133,38 +146,45 @@ class TrainConfig:
         return [k for k in a if a[k] != b[k]]
 
 
-# Table 2 of the paper (replay size, entropy coefficient, steps, episode length), plus our
-# per-task warm-up choice.
-TASK_DEFAULTS: dict[str, dict[str, Any]] = {
-    "cartpole": dict(buffer_size=200_000, alpha=0.1, total_steps=200_000, episode_length=500),
-    "glucose": dict(buffer_size=100_000, alpha=0.2, total_steps=100_000, episode_length=200),
-    "quadrotor": dict(
-        buffer_size=1_000_000,
-        alpha=0.005,
-        total_steps=1_000_000,
-        episode_length=1000,
-        warmup_actions="policy",  # not in Table 2: see TrainConfig.warmup_actions
-    ),
-    # Table 2 lists a 5e6 buffer for 5e5 steps: a FIFO buffer larger than the run never wraps,
-    # so 5e5 trains identically, without 9 GB of RAM (6 padded seeds) and of every checkpoint.
-    # Table 2 gives 3000 steps per episode at 200 Hz: the same 15 s are 750 steps of our 50-Hz
-    # policy (envs_mjx.quadruped: the policy holds its action for 4 controller steps).
-    "quadruped": dict(buffer_size=500_000, alpha=0.005, total_steps=500_000, episode_length=750),
-}
+def check_method_hyperparameters(config: TrainConfig) -> None:
+    """One-line errors for method hyperparameters outside their meaningful range."""
+    ranges = {
+        "lam_init": (0.0, 1.0),
+        "lam_final": (0.0, 1.0),
+        "lyapunov_weight": (0.0, float("inf")),
+        "lam_exp_rate": (0.0, float("inf")),
+        "cost_budget": (0.0, float("inf")),
+    }
+    for name, (low, high) in ranges.items():
+        value = getattr(config, name)
+        if not low <= value <= high:
+            raise ValueError(f"{name} must be in [{low}, {high}], got {value}")
+    for name in ("lam_lr", "dual_lr"):
+        if not getattr(config, name) > 0.0:
+            raise ValueError(f"{name} must be > 0, got {getattr(config, name)}")
+    if not 0.0 < config.cbf_k <= 1.0:
+        raise ValueError(f"cbf_k must be in (0, 1], got {config.cbf_k}")
+    if not config.log_dual_min <= config.log_dual_init <= config.log_dual_max:
+        raise ValueError(
+            f"need log_dual_min <= log_dual_init <= log_dual_max, got {config.log_dual_min}, "
+            f"{config.log_dual_init}, {config.log_dual_max}"
+        )
 
 
 def paper_config(task: str, method: str = "autosafe", **overrides: Any) -> TrainConfig:
-    """The paper's configuration for ``task`` and ``method``, with ``overrides`` applied.
+    """The paper's configuration for ``task`` and ``method`` (TrainConfig's defaults with the
+    task's registered ones, Table 2 for shipped tasks), with ``overrides`` applied.
 
     Unknown tasks or override names raise a ``ValueError`` listing the valid ones.
     """
-    if task not in TASK_DEFAULTS:
-        raise ValueError(f"unknown task {task!r}; known tasks: {', '.join(TASK_DEFAULTS)}")
+    from autosafe_jax.tasks import get_task  # the task registry; it imports this module
+
+    defaults = get_task(task).defaults
     known = {f.name for f in dataclasses.fields(TrainConfig)}
     unknown = sorted(set(overrides) - known)
     if unknown:
         raise ValueError(f"unknown config field(s) {unknown}; valid: {sorted(known)}")
-    values: dict[str, Any] = dict(TASK_DEFAULTS[task], task=task, method=method)
+    values: dict[str, Any] = dict(defaults, task=task, method=method)
     values.update(overrides)
     return TrainConfig(**values)
 
@@ -174,7 +194,6 @@ SMOKE_SIZES: dict[str, Any] = dict(
     seeds=1,
     total_steps=200,
     chunk_steps=200,
-    eval_every=200,
     buffer_size=1000,
     hidden=(16, 16),
     batch_size=16,

@@ -34,7 +34,7 @@ import numpy as np
 import orbax.checkpoint as ocp
 
 from autosafe_jax.config import TrainConfig
-from autosafe_jax.methods import get_method, grid_key, stack_methods
+from autosafe_jax.methods import grid_key, method_of, stack_methods
 from autosafe_jax.runlock import writer_lock
 from autosafe_jax.runner import (
     InChunkProgress,
@@ -80,7 +80,7 @@ class GridParallel(SeedParallel):
     def __init__(self, configs: list[TrainConfig], devices: list[Any] | None = None) -> None:
         base = common_config(configs)
         self.configs = list(configs)
-        self.stacked = stack_methods(tuple(get_method(c.method) for c in configs))
+        self.stacked = stack_methods(tuple(method_of(c) for c in configs))
         trainer = make_train(base, self.stacked)
         member = [m for m, c in enumerate(configs) for _ in range(c.seeds)]
         runs = len(member)
@@ -198,7 +198,7 @@ def group_runs(
     for index, (config, run_dir) in enumerate(zip(configs, run_dirs, strict=True)):
         if (run_dir / "done.json").exists():
             continue
-        key = (grid_key(get_method(config.method)), latest_chunk(run_dir))
+        key = (grid_key(method_of(config)), latest_chunk(run_dir))
         groups.setdefault(key, []).append(index)
     seeds = [c.seeds for c in configs]
     capacity = per_device * devices

@@ -25,16 +25,10 @@ import orbax.checkpoint as ocp
 
 from autosafe_jax.ckpt_digest import usable_steps
 from autosafe_jax.config import TrainConfig
-from autosafe_jax.methods import get_method
+from autosafe_jax.methods import method_of
 from autosafe_jax.networks import Actor
-from autosafe_jax.policy import PolicyFn, make_constants, squashed_gaussian
-
-
-def make_env(config: TrainConfig) -> Any:
-    """The task's environment (``autosafe_jax.train.make_env``, imported lazily)."""
-    from autosafe_jax.train import make_env as make
-
-    return make(config)
+from autosafe_jax.policy import PolicyFn, policy_action
+from autosafe_jax.tasks import build_task, make_env
 
 
 def make_policy(
@@ -47,15 +41,9 @@ def make_policy(
     ``method_state`` (default: the method's initial state) and ``progress`` in [0, 1] (default
     1, the end of training) are bound for stateful or scheduled methods.
     """
-    from lmi.envelope import load_envelope
-
-    env = make_env(config)
-    envelope = load_envelope(config.task)
-    constants = make_constants(
-        envelope, env.action_low, env.action_high, config.t_min, config.t_max, config.min_keep
-    )
+    method = method_of(config)
+    env, constants = build_task(config, method.needs_envelope)
     actor = Actor(hidden=config.hidden, action_size=int(env.action_size))
-    method = get_method(config.method)
     state = method.init_state() if method_state is None else method_state
 
     def policy(
@@ -65,12 +53,18 @@ def make_policy(
         key: jax.Array,
         deterministic: bool | jax.Array = True,
     ) -> tuple[jax.Array, dict[str, jax.Array]]:
-        mean, log_std, temp_head = actor.apply(params, method.observe(obs, state, progress))
-        a_theta, log_prob = squashed_gaussian(
-            mean, log_std, key, constants.low, constants.high, deterministic
-        )
-        action, _, extras = method.act(
-            a_theta, log_prob, safety_state, temp_head, constants, state, progress
+        features = method.observe(obs, state, jnp.float32(progress))
+        action, _, extras, _ = policy_action(
+            actor,
+            method,
+            constants,
+            params,
+            features,
+            safety_state,
+            key,
+            deterministic,
+            state,
+            progress,
         )
         return action, extras
 
@@ -124,7 +118,7 @@ def load_policy(run_dir: str | Path, seed_index: int = 0) -> LoadedPolicy:
         raise ValueError(f"{config_path} is damaged ({error}); cannot tell what ran") from None
     if not 0 <= seed_index < config.seeds:
         raise ValueError(f"seed_index {seed_index} out of range: the run has {config.seeds} seeds")
-    method = get_method(config.method)
+    method = method_of(config)
     env = make_env(config)
     manager = ocp.CheckpointManager((run_dir / "checkpoints").absolute())
     step = newest_verified_step(manager)

@@ -11,12 +11,13 @@ the same extras keys (``lam``, ``T``, ``risk``, ``a_theta``, ``a_safe``, ``inter
 Log-densities: where the composition is affine and invertible in ``a_theta`` (AutoSafe, AdaLam)
 the exact change of variables is used; where it is not (Simplex's switch, the Residual's clip,
 the CBF projection) the entropy term is that of the learned policy, ``log pi_theta(a_theta)``.
-docs/training.md, section "Methods", lists every formula and constant.
+docs/methods.md lists every formula and constant (each constant is a TrainConfig field).
 """
 
 from __future__ import annotations
 
 import dataclasses
+import functools
 from collections.abc import Callable
 from typing import Any, NamedTuple
 
@@ -24,7 +25,14 @@ import jax
 import jax.numpy as jnp
 
 from autosafe_jax import cbf, safety
-from autosafe_jax.policy import SafetyConstants, blend, blend_with_temperature
+from autosafe_jax.config import TrainConfig
+from autosafe_jax.policy import (
+    SafetyConstants,
+    affine_blend,
+    blend,
+    blend_actions,
+    blend_with_temperature,
+)
 
 MethodState = Any  # a pytree of arrays ({} for stateless methods)
 Extras = dict[str, jax.Array]
@@ -40,20 +48,18 @@ RewardFn = Callable[[jax.Array, jax.Array, jax.Array, SafetyConstants, Any], jax
 # cost(violation (), e (n,), next_e (n,), constants, state) -> cost ()
 CostFn = Callable[[jax.Array, jax.Array, jax.Array, SafetyConstants, Any], jax.Array]
 
-# Lyapunov shaping weight: r' = r + w (V(e) - V(e')), V(e) = e'Pe.
-LYAPUNOV_WEIGHT = 1.0
-# AdaLam: lam starts at LAM_INIT and decays to LAM_FINAL (linear) or as
-# LAM_INIT exp(-LAM_EXP_RATE progress) (exponential) over the whole run; the learned rule
-# takes bounded gradient-ascent steps on Q of size <= LAM_LR per update.
-LAM_INIT = 0.99
-LAM_FINAL = 0.0
-LAM_EXP_RATE = 5.0
-LAM_LR = 1e-3
-# SAC-Lagrangian: budget on the per-step rate of envelope exits, dual step, multiplier range.
-COST_BUDGET = 0.01
-DUAL_LR = 3e-3
-LOG_DUAL_INIT = 0.0
-LOG_DUAL_RANGE = (-10.0, 5.0)
+# The methods' hyperparameters are fields of TrainConfig (recorded in every run's config.json,
+# settable with the sweep's --set); these names are their defaults, for the functions' defaults.
+_DEFAULTS = TrainConfig()
+LYAPUNOV_WEIGHT = _DEFAULTS.lyapunov_weight
+LAM_INIT = _DEFAULTS.lam_init
+LAM_FINAL = _DEFAULTS.lam_final
+LAM_EXP_RATE = _DEFAULTS.lam_exp_rate
+LAM_LR = _DEFAULTS.lam_lr
+COST_BUDGET = _DEFAULTS.cost_budget
+DUAL_LR = _DEFAULTS.dual_lr
+LOG_DUAL_INIT = _DEFAULTS.log_dual_init
+LOG_DUAL_RANGE = (_DEFAULTS.log_dual_min, _DEFAULTS.log_dual_max)
 
 
 class MethodContext(NamedTuple):
@@ -76,7 +82,10 @@ class MethodContext(NamedTuple):
 
 
 def envelope_exit_cost(violation, e, next_e, c: SafetyConstants, state=None) -> jax.Array:
-    """Cost 1 when the next state is outside the envelope (``e'Pe > 1``; every violation is)."""
+    """Cost 1 when the next state is outside the envelope (``e'Pe > 1``; every violation is).
+    A task without an envelope (``c.has_envelope`` False) costs its violations instead."""
+    if not c.has_envelope:
+        return jnp.asarray(violation, jnp.float32)
     return (safety.risk(c.P, next_e) > 1.0).astype(jnp.float32)
 
 
@@ -100,6 +109,10 @@ class Method:
       cost_weight: state -> () the multiplier on the cost critic (Lagrangian dual variable).
       solo: static flag: never share a grid program (``stack_methods``) with other methods,
         whose every step would then compute this method's costly composition too.
+      configure: TrainConfig -> the fields above rebuilt from the run's hyperparameters
+        (``get_method(name, config)``); ``None`` for a method without any.
+      needs_envelope: static flag: the method reads the envelope (P, K); False for the
+        model-free methods, which also train on a task without one.
     """
 
     name: str
@@ -116,6 +129,8 @@ class Method:
     cost_critic: bool = False
     cost_weight: Callable[[MethodState], jax.Array] = lambda state: jnp.float32(0.0)
     solo: bool = False
+    configure: Callable[[TrainConfig], dict[str, Any]] | None = None
+    needs_envelope: bool = True
 
     def act(
         self,
@@ -253,39 +268,40 @@ def adalam_schedule(
     raise ValueError(f"unknown AdaLam schedule {rule!r}; valid: linear, exp")
 
 
-def adalam_action(a_theta: jax.Array, a_safe: jax.Array, lam: jax.Array) -> jax.Array:
-    """``(1 - lam) a_theta + lam a_safe``; a_theta, a_safe (..., m), lam () or (...)."""
-    lam = jnp.asarray(lam)[..., None]
-    return (1.0 - lam) * a_theta + lam * a_safe
-
-
 def adalam_learned_update(state: MethodState, ctx: MethodContext, lr: float = LAM_LR):
     """Gradient ascent on ``mean_B Q(s, (1 - lam) a_theta + lam a_safe)`` in ``lam``.
 
     The step is ``lr * g / (1 + |g|)`` (at most ``lr`` whatever the critic's scale), then
     ``lam`` is clipped to [0, 1]. state: ``{"lam": ()}``.
     """
-    objective = lambda lam: jnp.mean(ctx.q(adalam_action(ctx.a_theta, ctx.a_safe, lam)))  # noqa: E731
+    objective = lambda lam: jnp.mean(ctx.q(blend_actions(ctx.a_theta, ctx.a_safe, lam)))  # noqa: E731
     grad = jax.grad(objective)(state["lam"])
     lam = jnp.clip(state["lam"] + lr * grad / (1.0 + jnp.abs(grad)), 0.0, 1.0)
     return {"lam": lam}
 
 
-def make_adalam(rule: str) -> dict[str, Any]:
-    """The Method fields of AdaLam with update ``rule`` in {linear, exp, learned}."""
+def make_adalam(
+    rule: str,
+    lam_init: float = LAM_INIT,
+    lam_final: float = LAM_FINAL,
+    rate: float = LAM_EXP_RATE,
+    lr: float = LAM_LR,
+) -> dict[str, Any]:
+    """The Method fields of AdaLam with update ``rule`` in {linear, exp, learned}: the blend
+    ``policy.affine_blend`` with ``lam`` from ``adalam_schedule`` (or learned), lam observed."""
     if rule not in ("linear", "exp", "learned"):
         raise ValueError(f"unknown AdaLam update rule {rule!r}; valid: linear, exp, learned")
     learned = rule == "learned"
 
     def lam_of(state: MethodState, progress: jax.Array) -> jax.Array:
-        return state["lam"] if learned else adalam_schedule(progress, rule)
+        if learned:
+            return state["lam"]
+        return adalam_schedule(progress, rule, lam_init, lam_final, rate)
 
     def compose(a_theta, log_prob, e, temp_head, c, state, progress):
         extras = _extras(e, a_theta, c, lam=lam_of(state, progress))
         lam = extras["lam"]
-        action = adalam_action(a_theta, extras["a_safe"], lam)
-        m = a_theta.shape[-1]
-        log_prob = log_prob - m * jnp.log(jnp.maximum(1.0 - lam, c.min_keep))
+        action, log_prob = affine_blend(a_theta, log_prob, extras["a_safe"], lam, c.min_keep)
         extras["intervened"] = (lam > 0.5).astype(action.dtype)
         return action, log_prob, extras, _metrics(extras)
 
@@ -295,8 +311,11 @@ def make_adalam(rule: str) -> dict[str, Any]:
 
     fields: dict[str, Any] = {"compose": compose, "observe": observe, "obs_extra": 1}
     if learned:
-        fields["init_state"] = lambda: {"lam": jnp.float32(LAM_INIT)}
-        fields["update_state"] = adalam_learned_update
+        fields["init_state"] = lambda: {"lam": jnp.float32(lam_init)}
+        fields["update_state"] = functools.partial(adalam_learned_update, lr=lr)
+    fields["configure"] = lambda config: make_adalam(
+        rule, config.lam_init, config.lam_final, config.lam_exp_rate, config.lam_lr
+    )
     return fields
 
 
@@ -315,15 +334,16 @@ def lagrangian_update(
     ctx: MethodContext,
     budget: float = COST_BUDGET,
     lr: float = DUAL_LR,
+    log_dual_range: tuple[float, float] = LOG_DUAL_RANGE,
 ) -> MethodState:
     """Dual ascent on ``log nu``: ``log nu += lr ((1 - gamma) mean_B Q_c(s, pi(s)) - budget)``.
 
     ``(1 - gamma) Q_c`` is the cost critic's estimate of the per-step cost rate, so the
     multiplier rises while the policy leaves the envelope more often than ``budget`` and falls
-    otherwise. state: ``{"log_dual": ()}``, clipped to ``LOG_DUAL_RANGE``.
+    otherwise. state: ``{"log_dual": ()}``, clipped to ``log_dual_range``.
     """
     rate = (1.0 - ctx.gamma) * jnp.mean(ctx.cost_value)
-    log_dual = jnp.clip(state["log_dual"] + lr * (rate - budget), *LOG_DUAL_RANGE)
+    log_dual = jnp.clip(state["log_dual"] + lr * (rate - budget), *log_dual_range)
     return {"log_dual": log_dual}
 
 
@@ -360,14 +380,43 @@ def method_names() -> list[str]:
     return list(_METHODS)
 
 
-def get_method(name: str) -> Method:
-    """The method called ``name``; unknown names raise a ``ValueError`` listing valid ones."""
+def get_method(name: str, config: TrainConfig | None = None) -> Method:
+    """The method called ``name``, with its hyperparameters taken from ``config`` when given
+    (else their defaults); unknown names raise a ``ValueError`` listing valid ones."""
     if name not in _METHODS:
         raise ValueError(f"unknown method {name!r}; valid methods: {', '.join(_METHODS)}")
-    return _METHODS[name]
+    method = _METHODS[name]
+    if config is None or method.configure is None:
+        return method
+    return dataclasses.replace(method, **method.configure(config))
 
 
-register(Method("sac", "Soft actor-critic, no safety mechanism (e is observed).", compose_sac))
+def method_of(config: TrainConfig) -> Method:
+    """``config.method`` built with ``config``'s hyperparameters."""
+    return get_method(config.method, config)
+
+
+def lagrangian_fields(config: TrainConfig = _DEFAULTS) -> dict[str, Any]:
+    """SAC-Lagrangian's state and dual update with ``config``'s budget, step and range."""
+    return {
+        "init_state": lambda: {"log_dual": jnp.float32(config.log_dual_init)},
+        "update_state": functools.partial(
+            lagrangian_update,
+            budget=config.cost_budget,
+            lr=config.dual_lr,
+            log_dual_range=(config.log_dual_min, config.log_dual_max),
+        ),
+    }
+
+
+register(
+    Method(
+        "sac",
+        "Soft actor-critic, no safety mechanism (e is observed).",
+        compose_sac,
+        needs_envelope=False,
+    )
+)
 register(
     Method(
         "autosafe",
@@ -394,6 +443,9 @@ register(
         "SAC with Lyapunov shaping r + (V(e) - V(e')), V = e'Pe.",
         compose_sac,
         shape_reward=lyapunov_reward,
+        configure=lambda config: {
+            "shape_reward": functools.partial(lyapunov_reward, weight=config.lyapunov_weight)
+        },
     )
 )
 register(
@@ -401,10 +453,11 @@ register(
         "lagrangian",
         "SAC-Lagrangian: cost = leaving the envelope, cost critic, dual ascent to a 1% budget.",
         compose_sac,
-        init_state=lambda: {"log_dual": jnp.float32(LOG_DUAL_INIT)},
-        update_state=lagrangian_update,
         cost_critic=True,
         cost_weight=lambda state: jnp.exp(state["log_dual"]),
+        configure=lagrangian_fields,
+        needs_envelope=False,
+        **lagrangian_fields(),
     )
 )
 register(
@@ -506,4 +559,5 @@ def stack_methods(methods: tuple[Method, ...]) -> Method:
         obs_extra=first.obs_extra,
         cost_critic=first.cost_critic,
         cost_weight=lambda state: dispatch(lambda m: m.cost_weight, state),
+        needs_envelope=any(m.needs_envelope for m in methods),
     )

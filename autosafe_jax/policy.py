@@ -10,13 +10,16 @@ log-density. ``make_policy`` binds a method and an actor into the notebook-facin
 from __future__ import annotations
 
 from collections.abc import Callable
-from typing import Any, NamedTuple
+from typing import TYPE_CHECKING, Any, NamedTuple
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 
 from autosafe_jax import safety
+
+if TYPE_CHECKING:
+    from autosafe_jax.methods import Method
 
 LOG_2PI = float(np.log(2.0 * np.pi))
 
@@ -28,7 +31,8 @@ class SafetyConstants(NamedTuple):
     t_min/t_max: ERA temperature range, min_keep: floor on ``1 - lam`` in the log-density.
     cbf_G (p, m), cbf_r0 (p,), cbf_R (p, n): the CBF filter's rows ``cbf_G a <= cbf_r0 + cbf_R e``
     (``autosafe_jax.cbf.cbf_rows``); ``None`` for hand-built constants (the filter then only
-    clips to the action box).
+    clips to the action box). has_envelope: static; False for a task without an envelope
+    (``autosafe_jax.tasks.model_free_constants``: P and K are zeros).
     """
 
     P: jax.Array
@@ -42,6 +46,7 @@ class SafetyConstants(NamedTuple):
     cbf_G: jax.Array | None = None
     cbf_r0: jax.Array | None = None
     cbf_R: jax.Array | None = None
+    has_envelope: bool = True
 
 
 def make_constants(
@@ -149,12 +154,79 @@ def blend_with_temperature(
     T = jnp.broadcast_to(T, z.shape)
     lam = safety.era(z, T)
     a_safe = safety.safe_action(c.K, e, c.a_star, c.low, c.high)
+    action, log_prob = affine_blend(a_theta, log_prob_theta, a_safe, lam, c.min_keep)
+    extras = {"lam": lam, "T": T, "risk": z, "a_theta": a_theta, "a_safe": a_safe}
+    return action, log_prob, extras
+
+
+def blend_actions(a_theta: jax.Array, a_safe: jax.Array, lam: jax.Array) -> jax.Array:
+    """``(1 - lam) a_theta + lam a_safe``: a_theta, a_safe (..., m), lam () or (...)."""
+    return affine_blend(a_theta, jnp.zeros(()), a_safe, lam, 1.0)[0]
+
+
+def affine_blend(
+    a_theta: jax.Array,
+    log_prob_theta: jax.Array,
+    a_safe: jax.Array,
+    lam: jax.Array,
+    min_keep: float,
+) -> tuple[jax.Array, jax.Array]:
+    """The one blend of AutoSafe, its scheduled variants and AdaLam, with its log-density.
+
+    ``a = (1 - lam) a_theta + lam a_safe`` is affine in ``a_theta`` with Jacobian
+    ``(1 - lam) I``, so ``log pi(a) = log pi_theta(a_theta) - m log(1 - lam)``, with ``1 - lam``
+    floored at ``min_keep`` (the density stays finite where the safe controller takes over).
+    a_theta, a_safe (..., m), log_prob_theta (...), lam () or (...) -> (a (..., m), log_prob (...)).
+    """
+    lam = jnp.asarray(lam)
+    # One ``1 - lam`` for both outputs, taken before the broadcast: XLA's fused kernels, and so
+    # the trained numbers' last bits, depend on this order (tests/test_pinned.py).
     keep = 1.0 - lam
     action = keep[..., None] * a_theta + lam[..., None] * a_safe
     m = a_theta.shape[-1]
-    log_prob = log_prob_theta - m * jnp.log(jnp.maximum(keep, c.min_keep))
-    extras = {"lam": lam, "T": T, "risk": z, "a_theta": a_theta, "a_safe": a_safe}
-    return action, log_prob, extras
+    log_prob = log_prob_theta - m * jnp.log(jnp.maximum(keep, min_keep))
+    return action, log_prob
+
+
+def policy_action(
+    actor: Any,
+    method: Method,
+    constants: SafetyConstants,
+    actor_params: Any,
+    features: jax.Array,
+    safety_state: jax.Array,
+    key: jax.Array,
+    deterministic: bool | jax.Array = False,
+    method_state: Any = None,
+    progress: jax.Array | float = 0.0,
+    warmup: tuple[jax.Array, jax.Array] | None = None,
+) -> tuple[jax.Array, jax.Array, dict[str, jax.Array], dict[str, jax.Array]]:
+    """The policy: actor -> ``a_theta`` -> the method's executed action. Training, exploration
+    and ``load_policy`` all act through this one function.
+
+    features (..., d): what the networks see (the env's observation after ``method.observe``);
+    safety_state (..., n). ``warmup = (uniform (..., m), warming_up ())`` replaces ``a_theta`` by
+    ``uniform`` while ``warming_up`` (the method still composes it, so AutoSafe stays safe).
+    ``method_state`` defaults to the method's initial state. Returns (action (..., m),
+    log_prob (...), extras with the uniform keys, step metrics).
+    """
+    mean, log_std, temp_head = actor.apply(actor_params, features)
+    a_theta, log_prob = squashed_gaussian(
+        mean, log_std, key, constants.low, constants.high, deterministic
+    )
+    if warmup is not None:
+        uniform, warming_up = warmup
+        a_theta = jnp.where(warming_up, uniform, a_theta)
+    state = method.init_state() if method_state is None else method_state
+    return method.compose(
+        a_theta,
+        log_prob,
+        safety_state,
+        temp_head,
+        constants,
+        state,
+        jnp.asarray(progress, jnp.float32),
+    )
 
 
 PolicyFn = Callable[[Any, jax.Array, jax.Array, jax.Array, bool], tuple[jax.Array, dict]]

@@ -39,15 +39,14 @@ from autosafe_jax.native_noise import drop_native_noise
 from autosafe_jax.runlock import writer_lock
 from autosafe_jax.stop import RunInterrupted, stopped_text, uninterrupted
 from autosafe_jax.storage import (
-    FULL_ERRNOS,
     DiskFullError,
     directory_bytes,
     full_disk_cause,
     held_stderr,
     require_space,
+    write_atomic,
 )
 from autosafe_jax.train import NAN_QUANTITIES, Trainer, TrainState, make_train
-from lmi.envelope import atomic_write
 
 
 class ConfigMismatchError(ValueError):
@@ -60,22 +59,6 @@ class DamagedFileError(ValueError):
 
 class TrainingDivergedError(RuntimeError):
     """A non-finite loss or parameter appeared; names the seed, the step and the quantity."""
-
-
-def write_atomic(path: Path, text: str) -> None:
-    """Write ``text`` to ``path`` through a temporary file and ``os.replace`` (never partial);
-    a full disk raises ``DiskFullError`` naming the file (the old file is left as it was)."""
-    path.parent.mkdir(parents=True, exist_ok=True)
-    data = text.encode()
-    try:
-        atomic_write(path, lambda f: f.write(data))
-    except OSError as error:
-        if error.errno not in FULL_ERRNOS:
-            raise
-        raise DiskFullError(
-            f"could not write {path} ({len(data)} bytes): {error.strerror}; the previous "
-            "version is kept; free some space and resume with the same command",
-        ) from None
 
 
 def host_fingerprint() -> str:

@@ -29,7 +29,7 @@ from autosafe_jax.losses import (
 )
 from autosafe_jax.methods import Method, MethodContext
 from autosafe_jax.networks import Actor, TwinCritic
-from autosafe_jax.policy import SafetyConstants, squashed_gaussian
+from autosafe_jax.policy import SafetyConstants, policy_action
 
 
 class Transition(NamedTuple):
@@ -186,10 +186,19 @@ def draw_action(
 ) -> tuple[jax.Array, jax.Array, dict[str, jax.Array]]:
     """The method's policy: obs (..., d) as the networks see it, safety_state (..., n) ->
     (action (..., m), logp (...), extras). method_state defaults to its initial value."""
-    c = parts.constants
-    mean, log_std, temp_head = parts.actor.apply(actor_params, obs)
-    a_theta, log_prob = squashed_gaussian(mean, log_std, key, c.low, c.high, deterministic)
-    return parts.method.act(a_theta, log_prob, safety_state, temp_head, c, method_state, progress)
+    action, log_prob, extras, _ = policy_action(
+        parts.actor,
+        parts.method,
+        parts.constants,
+        actor_params,
+        obs,
+        safety_state,
+        key,
+        deterministic,
+        method_state,
+        progress,
+    )
+    return action, log_prob, extras
 
 
 def q_values(parts: AgentParts, critic_params: Any, obs: jax.Array, action: jax.Array) -> jax.Array:

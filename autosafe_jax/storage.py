@@ -25,9 +25,9 @@ import threading
 import time
 import traceback
 import warnings
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from pathlib import Path
-from typing import TextIO
+from typing import BinaryIO, TextIO
 
 # Room kept beside a checkpoint's own bytes: its metadata, the digest, metrics.jsonl.
 SPACE_MARGIN_BYTES = 1 << 20
@@ -48,6 +48,38 @@ class DiskFullError(OSError):
 
     def __str__(self) -> str:
         return str(self.strerror)
+
+
+def atomic_write(path: Path, write: Callable[[BinaryIO], object]) -> None:
+    """Write via ``write(file_object)`` to a temp file beside ``path``, then ``os.replace`` it."""
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
+    try:
+        with os.fdopen(fd, "wb") as f:
+            write(f)
+            f.flush()
+            os.fsync(f.fileno())
+        os.chmod(tmp, 0o644)  # mkstemp makes files private; results are meant to be shared
+        os.replace(tmp, path)
+    except BaseException:
+        if os.path.exists(tmp):
+            os.unlink(tmp)
+        raise
+
+
+def write_atomic(path: Path, text: str) -> None:
+    """Write ``text`` to ``path`` through a temporary file and ``os.replace`` (never partial);
+    a full disk raises ``DiskFullError`` naming the file (the old file is left as it was)."""
+    path.parent.mkdir(parents=True, exist_ok=True)
+    data = text.encode()
+    try:
+        atomic_write(path, lambda f: f.write(data))
+    except OSError as error:
+        if error.errno not in FULL_ERRNOS:
+            raise
+        raise DiskFullError(
+            f"could not write {path} ({len(data)} bytes): {error.strerror}; the previous "
+            "version is kept; free some space and resume with the same command",
+        ) from None
 
 
 def directory_bytes(path: Path) -> int:

@@ -16,12 +16,12 @@ import jax
 import jax.numpy as jnp
 from flax import struct
 
-import envs_mjx
 from autosafe_jax import buffer as replay
 from autosafe_jax.config import TrainConfig
-from autosafe_jax.methods import Method, get_method
-from autosafe_jax.policy import SafetyConstants, make_constants, squashed_gaussian
+from autosafe_jax.methods import Method, method_of
+from autosafe_jax.policy import SafetyConstants, policy_action
 from autosafe_jax.sac import Agent, AgentState, Transition, make_agent
+from autosafe_jax.tasks import build_task
 from envs_mjx.base import AutoResetWrapper, EnvState, SafeEnv
 
 # Codes for the first non-finite quantity a seed met (``TrainState.nan_what``).
@@ -98,25 +98,12 @@ class Trainer(NamedTuple):
     finish_chunk: Callable[..., tuple[TrainState, dict[str, jax.Array]]]
 
 
-def make_env(config: TrainConfig) -> SafeEnv:
-    """The task's environment with the run's episode length and overrides."""
-    return envs_mjx.make(
-        config.task, episode_length=config.episode_length, **dict(config.env_overrides)
-    )
-
-
 def make_train(config: TrainConfig, method: Method | None = None) -> Trainer:
     """Build the pure training functions for ``config`` (loads the task's envelope once).
 
     ``method`` (default: the registry's ``config.method``) may be a ``stack_methods`` grid."""
-    from lmi.envelope import load_envelope
-
-    method = get_method(config.method) if method is None else method
-    env = make_env(config)
-    envelope = load_envelope(config.task)
-    constants = make_constants(
-        envelope, env.action_low, env.action_high, config.t_min, config.t_max, config.min_keep
-    )
+    method = method_of(config) if method is None else method
+    env, constants = build_task(config, method.needs_envelope)
     parts = RunParts(
         config=config,
         method=method,
@@ -192,13 +179,18 @@ def explore(
     ``warmup_actions="uniform"``) or the actor's own sample ("policy"), and either way the
     method composes the executed action (AutoSafe stays safe).
     obs: what the networks see. Returns (action, extras, step metrics)."""
-    c = parts.constants
-    mean, log_std, temp_head = parts.agent.actor.apply(agent_state.actor_params, obs)
-    a_theta, log_prob = squashed_gaussian(mean, log_std, key, c.low, c.high)
-    if parts.config.warmup_actions == "uniform":
-        a_theta = jnp.where(warming_up, uniform, a_theta)
-    action, _, extras, step_metrics = parts.method.compose(
-        a_theta, log_prob, env_state.safety_state, temp_head, c, agent_state.method_state, progress
+    warmup = (uniform, warming_up) if parts.config.warmup_actions == "uniform" else None
+    action, _, extras, step_metrics = policy_action(
+        parts.agent.actor,
+        parts.method,
+        parts.constants,
+        agent_state.actor_params,
+        obs,
+        env_state.safety_state,
+        key,
+        method_state=agent_state.method_state,
+        progress=progress,
+        warmup=warmup,
     )
     return action, extras, step_metrics
 

@@ -94,7 +94,7 @@ def main(argv: list[str] | None = None) -> None:
     )
     ax.legend(loc="upper left")
     fig.tight_layout()
-    from lmi.envelope import atomic_write
+    from autosafe_jax.storage import atomic_write
 
     atomic_write(Path(args.out), lambda f: fig.savefig(f, format="png", dpi=120))
     print(

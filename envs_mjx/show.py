@@ -19,8 +19,8 @@ import jax
 import numpy as np
 
 import envs_mjx
+from autosafe_jax.storage import atomic_write
 from envs_mjx.common import safe_rollout
-from lmi.envelope import atomic_write
 
 
 def single_coordinate_limits(

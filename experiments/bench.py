@@ -141,7 +141,7 @@ def train_point(spec: dict[str, Any]) -> dict[str, Any]:
     chunk = spec["chunk_steps"]
     chunks = spec["warm_chunks"] + spec["timed_chunks"]
     overrides: dict[str, Any] = dict(
-        seeds=spec["seeds"], chunk_steps=chunk, eval_every=chunk, total_steps=chunk * chunks
+        seeds=spec["seeds"], chunk_steps=chunk, total_steps=chunk * chunks
     )
     if spec.get("buffer_size"):
         overrides["buffer_size"] = spec["buffer_size"]
@@ -198,9 +198,7 @@ def program_point(spec: dict[str, Any]) -> dict[str, Any]:
 
     chunk = spec["chunk_steps"]
     chunks = spec["warm_chunks"] + spec["timed_chunks"]
-    overrides = dict(
-        seeds=spec["seeds"], chunk_steps=chunk, eval_every=chunk, total_steps=chunk * chunks
-    )
+    overrides = dict(seeds=spec["seeds"], chunk_steps=chunk, total_steps=chunk * chunks)
     if spec.get("buffer_size"):
         overrides["buffer_size"] = spec["buffer_size"]
     configs = [paper_config(spec["task"], m, **overrides) for m in spec["methods"]]
@@ -474,18 +472,17 @@ def parse_ints(text: str) -> list[int]:
 
 
 def registered_tasks() -> list[str]:
-    """Tasks that are both registered in ``envs_mjx`` and have paper defaults."""
-    import envs_mjx
-    from autosafe_jax.config import TASK_DEFAULTS
+    """The tasks of the training registry (``autosafe_jax.tasks``)."""
+    from autosafe_jax.tasks import task_names
 
-    return [t for t in envs_mjx.names() if t in TASK_DEFAULTS]
+    return task_names()
 
 
 def default_buffers(tasks: list[str]) -> list[int]:
     """Each task's paper buffer size (Table 2), sorted, without repeats."""
-    from autosafe_jax.config import TASK_DEFAULTS
+    from autosafe_jax.config import paper_config
 
-    return sorted({int(TASK_DEFAULTS[t]["buffer_size"]) for t in tasks})
+    return sorted({paper_config(t).buffer_size for t in tasks})
 
 
 def fraction_of_peak(

@@ -137,7 +137,7 @@ def plot_task(task: str, out: str | Path, path: str | Path | None = None) -> Pat
     ax_vio.legend(loc="center right", fontsize=8, title="final, per seed", title_fontsize=8)
     fig.suptitle("mean ± standard error over seeds", fontsize=9)
     fig.tight_layout()
-    from lmi.envelope import atomic_write
+    from autosafe_jax.storage import atomic_write
 
     target = Path(path) if path else root / "figure4.png"
     target.parent.mkdir(parents=True, exist_ok=True)

@@ -11,14 +11,16 @@ checkpoint, so a long sweep can be completed after any interruption. Results liv
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import os
 import shlex
 import sys
 import time
 from pathlib import Path
 
-from autosafe_jax.config import TASK_DEFAULTS, WARMUP_ACTIONS, TrainConfig, paper_config
+from autosafe_jax.config import WARMUP_ACTIONS, TrainConfig, paper_config
 from autosafe_jax.methods import method_names
+from autosafe_jax.tasks import task_names
 
 # The methods of the paper's Figure 4, AutoSafe, SAC and Simplex first (the comparison that
 # matters most is complete soonest); the CBF filter (App. E.5), the AdaLam variants (E.3) and
@@ -74,9 +76,7 @@ def build_parser() -> argparse.ArgumentParser:
 
 def add_run_options(parser: argparse.ArgumentParser) -> None:
     """The options that choose the runs and their configuration."""
-    parser.add_argument(
-        "--task", required=True, help=f"one of: {', '.join(t for t in TASK_DEFAULTS)}"
-    )
+    parser.add_argument("--task", required=True, help=f"one of: {', '.join(task_names())}")
     parser.add_argument("--seeds", type=int, default=5, help="seeds per method (default 5)")
     parser.add_argument(
         "--methods",
@@ -109,6 +109,16 @@ def add_run_options(parser: argparse.ArgumentParser) -> None:
         "quadrotor, uniform elsewhere)",
     )
     parser.add_argument("--seed", type=int, default=0, help="base seed (seed i = base + i)")
+    parser.add_argument(
+        "--set",
+        dest="settings",
+        action="append",
+        default=[],
+        metavar="FIELD=VALUE",
+        help="set any TrainConfig field for every method of the sweep, e.g. --set gamma=0.995 "
+        "--set cost_budget=0.02 --set hidden=64,64 (repeatable; recorded in each run's "
+        "config.json; docs/getting-started.md lists the fields)",
+    )
 
 
 def add_output_options(parser: argparse.ArgumentParser) -> None:
@@ -151,17 +161,62 @@ def sweep_config(args: argparse.Namespace, method: str) -> TrainConfig:
     if args.steps is not None:
         overrides["total_steps"] = args.steps
     if args.chunk_steps is not None:
-        overrides["chunk_steps"] = overrides["eval_every"] = args.chunk_steps
+        overrides["chunk_steps"] = args.chunk_steps
     elif args.steps is not None and args.steps < 10_000:
-        overrides["chunk_steps"] = overrides["eval_every"] = args.steps
+        overrides["chunk_steps"] = args.steps
     if args.warmup_steps is not None:
         overrides["warmup_steps"] = args.warmup_steps
     if args.warmup_actions is not None:
         overrides["warmup_actions"] = args.warmup_actions
+    overrides.update(parse_settings(args.settings))
     try:
         return paper_config(args.task, method, **overrides)
     except ValueError as error:
         raise SystemExit(f"error: {error}") from error
+
+
+# Fields the sweep sets itself (--task, --methods, --seeds, --seed) or that hold a structure.
+NOT_SETTABLE = ("task", "method", "seeds", "seed", "env_overrides")
+
+
+def parse_settings(settings: list[str]) -> dict:
+    """``["gamma=0.995", "hidden=64,64"]`` -> ``{"gamma": 0.995, "hidden": (64, 64)}``, each
+    value parsed as its TrainConfig field's type; a one-line error names a bad entry."""
+    fields = {f.name: f for f in dataclasses.fields(TrainConfig)}
+    values: dict = {}
+    for text in settings:
+        name, sep, raw = text.partition("=")
+        name = name.strip()
+        if not sep or not raw.strip():
+            raise SystemExit(f"error: --set {text!r}: expected FIELD=VALUE")
+        if name in NOT_SETTABLE:
+            raise SystemExit(f"error: --set {name}: use the sweep's own option for it")
+        if name not in fields:
+            valid = ", ".join(sorted(set(fields) - set(NOT_SETTABLE)))
+            raise SystemExit(f"error: --set {name!r} is not a config field; valid: {valid}")
+        if name in values:
+            raise SystemExit(f"error: --set {name} given twice")
+        values[name] = parse_field_value(name, raw.strip(), fields[name].default)
+    return values
+
+
+def parse_field_value(name: str, raw: str, default: object):
+    """``raw`` as the type of the field's ``default``: bool (true/false), int, float, a tuple of
+    ints (comma-separated), a str, or ``none`` for a field whose default is None."""
+    try:
+        if default is None:
+            return None if raw.lower() == "none" else float(raw)
+        if isinstance(default, bool):
+            if raw.lower() not in ("true", "false"):
+                raise ValueError
+            return raw.lower() == "true"
+        if isinstance(default, tuple):
+            return tuple(int(part) for part in raw.split(","))
+        return type(default)(raw)
+    except ValueError:
+        kind = "a tuple of ints" if isinstance(default, tuple) else type(default).__name__
+        kind = "none or a float" if default is None else kind
+        raise SystemExit(f"error: --set {name}={raw!r}: expected {kind}") from None
 
 
 def writable_root(out: Path) -> Path:
@@ -245,9 +300,9 @@ def run_programs(
 def main(argv: list[str] | None = None) -> int:
     """Entry point: run (or resume, or skip) each method, then draw the task's figure."""
     args = build_parser().parse_args(argv)
-    if args.task not in TASK_DEFAULTS:
+    if args.task not in task_names():
         raise SystemExit(
-            f"error: unknown task {args.task!r}; known tasks: {', '.join(TASK_DEFAULTS)}"
+            f"error: unknown task {args.task!r}; known tasks: {', '.join(task_names())}"
         )
     methods = parse_methods(args.methods)
     configs = [sweep_config(args, method) for method in methods]  # all checked before any runs

@@ -12,11 +12,12 @@ import dataclasses
 import hashlib
 import json
 import os
-import tempfile
 from pathlib import Path
 from typing import Any, Literal
 
 import numpy as np
+
+from autosafe_jax.storage import atomic_write
 
 ENVELOPE_DIR = Path(__file__).resolve().parent / "envelopes"
 FORMAT_VERSION = 1
@@ -154,22 +155,6 @@ def validate_envelope(env: Envelope, source: str = "envelope") -> None:
     min_eig = float(np.linalg.eigvalsh(env.P).min())
     if not min_eig > 0.0:
         raise EnvelopeError(f"{source}: P is not positive definite (min eigenvalue {min_eig:.3g})")
-
-
-def atomic_write(path: Path, write) -> None:
-    """Write via ``write(file_object)`` to a temp file beside ``path``, then ``os.replace`` it."""
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
-    try:
-        with os.fdopen(fd, "wb") as f:
-            write(f)
-            f.flush()
-            os.fsync(f.fileno())
-        os.chmod(tmp, 0o644)  # mkstemp makes files private; results are meant to be shared
-        os.replace(tmp, path)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-        raise
 
 
 def envelope_digest(env: Envelope) -> str:

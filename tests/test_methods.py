@@ -337,7 +337,7 @@ def test_cbf_rows_are_the_barrier_condition_on_the_linear_model(discrete):
 # --- every method trains -------------------------------------------------------------------------
 
 # One chunk that is the whole run, and a buffer just big enough for it.
-SIZES = dict(total_steps=300, chunk_steps=300, eval_every=300, buffer_size=300)
+SIZES = dict(total_steps=300, chunk_steps=300, buffer_size=300)
 _KEYS: dict[str, set[str]] = {}
 
 

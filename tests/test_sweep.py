@@ -48,7 +48,7 @@ def test_cli_overrides_reach_the_config_and_short_runs_warn_that_they_never_upda
     assert (paper.total_steps, paper.warmup_steps, paper.seeds) == (200_000, 1000, 5)
     assert warmup_warning(paper) is None
     smoke = sweep_config(parse(["--task", "glucose", "--steps", "400", "--seeds", "2"]), "sac")
-    assert (smoke.total_steps, smoke.chunk_steps, smoke.eval_every) == (400, 400, 400)
+    assert (smoke.total_steps, smoke.chunk_steps) == (400, 400)
     assert "400 env steps per seed do not exceed the 1000 warm-up steps" in warmup_warning(smoke)
     args = parse(["--task", "glucose", "--steps", "400", "--warmup-steps", "100"])
     assert sweep_config(args, "sac").warmup_steps == 100

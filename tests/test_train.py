@@ -90,11 +90,11 @@ def test_segmented_chunk_equals_the_one_program_chunk():
 
 def test_segment_steps_divide_the_chunk_in_whole_blocks():
     assert paper_config("cartpole").segment_steps == 500
-    three = smoke_config("cartpole", chunk_steps=300, eval_every=300, total_steps=300)
+    three = smoke_config("cartpole", chunk_steps=300, total_steps=300)
     assert three.segment_steps == 300
-    six = smoke_config("cartpole", chunk_steps=600, eval_every=600, total_steps=600)
+    six = smoke_config("cartpole", chunk_steps=600, total_steps=600)
     assert six.segment_steps == 300  # 600 > 500: two segments of 6 blocks
-    prime = smoke_config("cartpole", chunk_steps=550, eval_every=550, total_steps=550)
+    prime = smoke_config("cartpole", chunk_steps=550, total_steps=550)
     assert prime.segment_steps == 50  # 11 blocks: 550 > 500, so one block per segment
 
 
@@ -124,7 +124,7 @@ def test_progress_waits_for_each_segment_even_when_it_prints_nothing():
 
 def test_progress_lines_inside_a_chunk_name_steps_rate_eta_and_violations(tmp_path):
     lines: list[str] = []
-    config = tiny(total_steps=400, chunk_steps=400, eval_every=400, segment_target_steps=100)
+    config = tiny(total_steps=400, chunk_steps=400, segment_target_steps=100)
     run(config, tmp_path / "run", log=lines.append, later_seed_steps=4000)
     inside = [ln for ln in lines if "so far" in ln]
     assert inside, lines
@@ -276,7 +276,6 @@ def test_short_cartpole_run_learns_and_autosafe_stays_safe():
         seeds=2,
         total_steps=6000,
         chunk_steps=3000,
-        eval_every=3000,
         buffer_size=6000,
         hidden=(64, 64),
         batch_size=64,

@@ -40,7 +40,7 @@ Z_MAX = 0.8  # m
 X_DOT_MIN = -0.1  # m/s
 X_DOT_MAX = 0.6  # m/s
 CONTROL_DT = 0.005  # s, the low-level controller's period (the paper's 200 Hz loop)
-ACTION_REPEAT = 4  # controller steps per policy action (ours: see docs/environments.md)
+ACTION_REPEAT = 4  # controller steps per policy action (ours: see docs/tasks/quadruped.md)
 DT = CONTROL_DT * ACTION_REPEAT  # s, the policy period (50 Hz) the model is discretised at
 
 # The controller's reference-tracking gains (kept equal to envs_mjx.quadruped_control).
