@@ -39,9 +39,11 @@ sweep: $(STAMP)
 plot: $(STAMP)
 	$(PY) -m experiments.plot --task $(TASK) --out $(OUT)
 
-# Copy a sweep's small result files to docs/results/$(TASK) and redraw docs/images/figure4_$(TASK).png.
+# Copy a sweep's small result files to docs/results/$(TASK), redraw docs/images/figure4_$(TASK).png,
+# then regenerate every table of numbers in README.md and docs/ from docs/results/.
 publish: $(STAMP)
 	$(PY) -m experiments.publish --task $(TASK) --runs $(OUT)
+	$(PY) -m experiments.publish --tables-only
 
 bench: $(STAMP)
 	XLA_FLAGS="$(HOST_DEVICES) $(XLA_FLAGS)" $(PY) -m experiments.bench

@@ -1,27 +1,64 @@
-"""Copy a sweep's small result files into the repository and redraw its figure from them.
+"""Publish a sweep's results: copy its small files into the repository, redraw its figure, and
+regenerate every table of numbers in the docs from the committed files.
 
-    python -m experiments.publish --task glucose             # runs/glucose -> docs/results/glucose
-    make publish TASK=glucose
+    make publish TASK=glucose                           # both steps below
+    python -m experiments.publish --task glucose        # runs/glucose -> docs/results/glucose
+    python -m experiments.publish --tables-only         # rewrite the docs' tables
+    python -m experiments.publish --tables-only --check # exit 1 if a table is stale
 
-For every method directory under ``<runs>/<task>/`` that holds ``metrics.jsonl``, copies
-``config.json``, ``metrics.jsonl`` and (when the run finished) ``done.json`` into
-``<to>/<task>/<method>/`` (checkpoints stay behind: they are large and machine-specific), then
-draws Figure 4 from the copies into ``<images>/figure4_<task>.png``, so the README's figure is
-reproducible from committed files, and prints a Markdown table of each method's headline
-numbers (evaluation return, training violations). Unfinished runs are copied too and reported
-as such.
+With ``--task``: for every method directory under ``<runs>/<task>/`` that holds
+``metrics.jsonl``, copies ``config.json``, ``metrics.jsonl`` and (when the run finished)
+``done.json`` into ``<to>/<task>/<method>/`` (checkpoints stay behind: they are large and
+machine-specific), draws Figure 4 from the copies into ``<images>/figure4_<task>.png`` and prints
+the task's table. Unfinished runs are copied too and reported as such.
+
+With ``--tables-only``: README.md and every page under docs/ may hold generated tables between
+marker comments,
+
+    <!-- table:cartpole:summary -->
+    | ... rewritten from docs/results/cartpole/<method>/ ... |
+    <!-- /table -->
+
+``table:<source>:<kind>`` names a directory under ``--to`` and one of the kinds in ``KINDS``.
+Everything between the markers is replaced by the table computed from the files, so the docs'
+numbers cannot drift from the data (``tests/test_docs_tables.py`` checks that they have not).
 """
 
 from __future__ import annotations
 
 import argparse
 import json
+import re
 import sys
+from collections.abc import Callable
 from pathlib import Path
 
-from lmi.envelope import atomic_write
+from autosafe_jax.storage import atomic_write
 
 RESULT_FILES = ("config.json", "metrics.jsonl", "done.json")
+
+# Display names and row order of the tables (the sweep's order, then any others).
+LABELS = {
+    "autosafe": "AutoSafe",
+    "sac": "SAC",
+    "simplex": "Simplex",
+    "adalam": "AdaLam",
+    "residual": "Residual",
+    "lyapunov": "Lyapunov",
+    "lagrangian": "SAC-Lagrangian",
+    "cbf": "CBF",
+    "adalam-exp": "AdaLam (exponential decay)",
+    "adalam-learned": "AdaLam (learned lam)",
+    "autosafe-linear": "AutoSafe (T linear schedule)",
+    "autosafe-exp": "AutoSafe (T exponential schedule)",
+}
+
+# A block's markers each stand alone at the start of a line (an indented example is no block).
+BLOCK = re.compile(
+    r"^<!-- table:(?P<source>[^:\s]+):(?P<kind>[\w-]+) -->\n(?P<body>.*?)^<!-- /table -->$",
+    re.S | re.M,
+)
+OPENING = re.compile(r"^<!-- table:", re.M)
 
 
 def publish_task(task: str, runs: Path, to: Path) -> dict[str, bool]:
@@ -50,52 +87,309 @@ def publish_task(task: str, runs: Path, to: Path) -> dict[str, bool]:
     return published
 
 
-def summarise(run_dir: Path) -> dict[str, float | int]:
-    """Headline numbers of one run: final evaluation return (mean and standard error over
-    seeds), the return after the first and second chunks, and the training episodes that ended
-    in a violation (summed over seeds), at the last chunk every seed finished."""
+def summarise(run_dir: Path) -> dict:
+    """Headline numbers of one run, at the last chunk every seed finished: the evaluation
+    return (mean over seeds) after the first, the second and the last chunk and at its best
+    chunk, the last one's standard error and per-seed values, and the training episodes that
+    ended in a violation (summed over seeds, and per seed)."""
     from experiments.plot import load_curves, mean_and_error
 
     curves = load_curves(run_dir)
-    ret, vio = curves["eval_return"], curves["train_violations"]
-    seeds = ret.shape[0]
-    se = float(mean_and_error(ret)[1][-1])
+    if not curves:
+        raise ValueError(f"{run_dir} has no metrics (metrics.jsonl missing or empty)")
+    ret, vio, step = curves["eval_return"], curves["train_violations"], curves["step"]
+    second = min(1, ret.shape[1] - 1)
     return {
-        "seeds": seeds,
-        "steps": int(curves["step"][0, -1]),
+        "seeds": ret.shape[0],
+        "chunks": ret.shape[1],
+        "steps": int(step[0, -1]),
+        "first_step": int(step[0, 0]),
+        "second_step": int(step[0, second]),
         "first_return": float(ret[:, 0].mean()),
-        "second_return": float(ret[:, min(1, ret.shape[1] - 1)].mean()),
+        "second_return": float(ret[:, second].mean()),
+        "best_return": float(ret.mean(0).max()),
         "final_return": float(ret[:, -1].mean()),
-        "final_return_se": se,
+        "final_return_se": float(mean_and_error(ret)[1][-1]),
+        "final_returns": [float(x) for x in ret[:, -1]],
         "violations": int(vio[:, -1].sum()),
+        "violations_per_seed": [int(x) for x in vio[:, -1]],
+        "finished": (run_dir / "done.json").exists(),
     }
 
 
-def summary_table(root: Path, methods: list[str]) -> str:
-    """A Markdown table of ``summarise`` for each method directory under ``root``."""
-    lines = [
-        "| method | steps | eval return: 1st / 2nd / last evaluation | training violations |",
-        "| --- | --- | --- | --- |",
-    ]
-    for method in methods:
-        n = summarise(root / method)
-        lines.append(
-            f"| {method} | {n['steps']} | {n['first_return']:.1f} / {n['second_return']:.1f} / "
-            f"{n['final_return']:.1f} ± {n['final_return_se']:.1f} | {n['violations']} |"
+# --- number formats -------------------------------------------------------------------------------
+
+
+def decimals(values: list[float]) -> int:
+    """One decimal for returns of tens, none for hundreds (by the median magnitude)."""
+    magnitudes = sorted(abs(v) for v in values)
+    return 0 if magnitudes[len(magnitudes) // 2] >= 99.5 else 1
+
+
+def number(x: float, places: int) -> str:
+    """``x`` to ``places`` decimals, one where that would show a small value as 0; no "-0"."""
+    text = f"{x:.{places if abs(x) >= 0.95 else max(places, 1)}f}"
+    return text[1:] if text.startswith("-") and float(text) == 0 else text
+
+
+def mean_se(mean: float, se: float, seeds: int, places: int) -> str:
+    """``mean ± se`` at ``places`` (one significant digit for an error below 1)."""
+    if seeds < 2:
+        return number(mean, places)
+    error = f"{se:.1g}" if places == 0 and se < 0.95 else f"{se:.{places}f}"
+    return f"{number(mean, places)} ± {error}"
+
+
+def steps_text(n: int) -> str:
+    """10000 -> 1e4, 150000 -> 1.5e5."""
+    mantissa, exponent = f"{n:e}".split("e")
+    return f"{float(mantissa):g}e{int(exponent)}"
+
+
+def violations_text(total: int, per_seed: list[int]) -> str:
+    """``total (per seed, ...)``, or just ``0``."""
+    if total == 0 or len(per_seed) < 2:
+        return str(total)
+    return f"{total} ({', '.join(map(str, per_seed))})"
+
+
+# --- tables ---------------------------------------------------------------------------------------
+
+
+def method_dirs(root: Path) -> list[Path]:
+    """Method directories under ``root`` with results, in the sweep's order, then the rest."""
+    if not root.is_dir():
+        raise ValueError(f"no results directory {root}")
+    found = {p.name: p for p in root.iterdir() if (p / "metrics.jsonl").exists()}
+    if not found:
+        raise ValueError(f"no method under {root} has metrics.jsonl")
+    order = list(LABELS)
+    rank = {m: (order.index(m) if m in order else len(order), m) for m in found}
+    return [found[m] for m in sorted(found, key=rank.__getitem__)]
+
+
+def label(run_dir: Path, n: dict) -> str:
+    """A row's method name, marked when its run has not finished."""
+    name = LABELS.get(run_dir.name, run_dir.name)
+    return name if n["finished"] else f"{name} (unfinished)"
+
+
+def budget(rows: list[dict]) -> tuple[int, int] | None:
+    """(seeds, steps) when every row shares them, else None (then each row says its own)."""
+    pairs = {(n["seeds"], n["steps"]) for n in rows}
+    return next(iter(pairs)) if len(pairs) == 1 else None
+
+
+def table(header: list[str], rows: list[list[str]]) -> str:
+    lines = ["| " + " | ".join(header) + " |", "|" + " --- |" * len(header)]
+    return "\n".join(lines + ["| " + " | ".join(row) + " |" for row in rows]) + "\n"
+
+
+def summary_kind(root: Path) -> str:
+    """Final evaluation return and training violations of every method (the README's)."""
+    dirs = method_dirs(root)
+    stats = [summarise(d) for d in dirs]
+    shared = budget(stats)
+    where = f" after {steps_text(shared[1])} steps, {shared[0]} seeds" if shared else ""
+    places = decimals([n["final_return"] for n in stats])
+    rows = []
+    for d, n in zip(dirs, stats, strict=True):
+        own = "" if shared else f" ({n['seeds']} seeds, {steps_text(n['steps'])} steps)"
+        rows.append(
+            [
+                label(d, n),
+                mean_se(n["final_return"], n["final_return_se"], n["seeds"], places) + own,
+                str(n["violations"]),
+            ]
         )
-    return "\n".join(lines)
+    header = [
+        "method",
+        f"eval return{where} (mean ± s.e.)",
+        "training episodes ended by a violation (all seeds)",
+    ]
+    return table(header, rows)
+
+
+def curve_kind(root: Path) -> str:
+    """The return after the first, second and last chunk, the last one per seed, and the
+    violations in total and per seed (the results pages')."""
+    dirs = method_dirs(root)
+    stats = [summarise(d) for d in dirs]
+    shared = budget(stats)
+    first = stats[0]
+    at = " / ".join(steps_text(first[k]) for k in ("first_step", "second_step", "steps"))
+    seeds = f"{shared[0]} seeds" if shared else "seeds"
+    places = decimals([n["final_return"] for n in stats])
+    rows = []
+    for d, n in zip(dirs, stats, strict=True):
+        if (n["first_step"], n["second_step"], n["steps"]) != (
+            first["first_step"],
+            first["second_step"],
+            first["steps"],
+        ):
+            raise ValueError(f"{d} was evaluated at other steps than {dirs[0]}")
+        returns = (
+            f"{number(n['first_return'], places)} / {number(n['second_return'], places)} / "
+            f"{mean_se(n['final_return'], n['final_return_se'], n['seeds'], places)}"
+        )
+        rows.append(
+            [
+                label(d, n),
+                returns,
+                ", ".join(number(x, places) for x in n["final_returns"]),
+                violations_text(n["violations"], n["violations_per_seed"]),
+            ]
+        )
+    header = [
+        "method",
+        f"eval return at {at} steps (mean over {seeds}; last ± s.e.)",
+        "last eval return per seed",
+        "training episodes ended by a violation: all seeds (per seed)",
+    ]
+    return table(header, rows)
+
+
+def timing_kind(root: Path) -> str:
+    """Compile time, speed and wall time of every method's run, from its ``done.json``."""
+    rows = []
+    for d in method_dirs(root):
+        n = summarise(d)
+        if not n["finished"]:
+            rows.append([label(d, n), "—", "—", "—", "—"])
+            continue
+        done = json.loads((d / "done.json").read_text())
+        rows.append(
+            [
+                label(d, n),
+                f"{done['compile_s']:.1f}",
+                f"{done['seed_steps_per_s']:.0f}",
+                f"{done['mean_chunk_s'] * n['chunks'] / 60:.0f}",
+                str(done["devices"]),
+            ]
+        )
+    header = ["method", "compile (s)", "seed-steps/s", "time in chunks (min)", "devices"]
+    return table(header, rows)
+
+
+def runs_kind(root: Path) -> str:
+    """One row per run directory anywhere under ``root`` (the pilots): its budget, the return
+    after the first chunk, at its best chunk and at the end, and its violations."""
+    found = (p.parent.relative_to(root) for p in root.rglob("metrics.jsonl"))
+    dirs = [root / r for r in sorted(found, key=lambda r: (len(r.parts), r.as_posix()))]
+    if not dirs:
+        raise ValueError(f"no run under {root} has metrics.jsonl")
+    rows = []
+    for d in dirs:
+        n = summarise(d)
+        name = d.relative_to(root).as_posix() + ("" if n["finished"] else " (unfinished)")
+        places = decimals([n["final_return"]])
+        returns = (
+            f"{number(n['first_return'], places)} / {number(n['best_return'], places)} / "
+            f"{mean_se(n['final_return'], n['final_return_se'], n['seeds'], places)}"
+        )
+        rows.append(
+            [
+                f"`{name}`",
+                f"{n['seeds']} × {steps_text(n['steps'])}",
+                returns,
+                violations_text(n["violations"], n["violations_per_seed"]),
+            ]
+        )
+    header = [
+        "run",
+        "seeds × steps",
+        "eval return: first / best / last evaluation (mean over seeds; last ± s.e.)",
+        "training episodes ended by a violation: all seeds (per seed)",
+    ]
+    return table(header, rows)
+
+
+KINDS: dict[str, Callable[[Path], str]] = {
+    "summary": summary_kind,
+    "curve": curve_kind,
+    "timing": timing_kind,
+    "runs": runs_kind,
+}
+
+
+def render(results: Path, source: str, kind: str) -> str:
+    """The Markdown table ``kind`` of ``results/source``, ending with a newline."""
+    if kind not in KINDS:
+        raise ValueError(f"unknown table kind {kind!r}; valid: {', '.join(KINDS)}")
+    return KINDS[kind](results / source)
+
+
+def refresh(text: str, results: Path, where: str = "text") -> str:
+    """``text`` with every generated block recomputed from ``results``."""
+    if len(OPENING.findall(text)) != len(BLOCK.findall(text)):
+        raise ValueError(f"{where}: a '<!-- table:...' marker has no '<!-- /table -->' after it")
+
+    def replace(match: re.Match) -> str:
+        try:
+            body = render(results, match["source"], match["kind"])
+        except ValueError as error:
+            line = text.count("\n", 0, match.start()) + 1
+            raise ValueError(f"{where} line {line}: {error}") from None
+        return f"<!-- table:{match['source']}:{match['kind']} -->\n{body}<!-- /table -->"
+
+    return BLOCK.sub(replace, text)
+
+
+def stale_blocks(text: str, results: Path, where: str = "text") -> list[str]:
+    """``source:kind`` of every block in ``text`` whose table differs from the data."""
+    fresh = BLOCK.finditer(refresh(text, results, where))
+    return [
+        f"{old['source']}:{old['kind']}"
+        for old, new in zip(BLOCK.finditer(text), fresh, strict=True)
+        if old["body"] != new["body"]
+    ]
+
+
+def documents(repo: Path) -> list[Path]:
+    """README.md and every Markdown page under docs/ (not the data under docs/results/)."""
+    docs = repo / "docs"
+    pages = [p for p in sorted(docs.rglob("*.md")) if p.relative_to(docs).parts[0] != "results"]
+    return [repo / "README.md", *pages]
+
+
+def rewrite_tables(repo: Path, results: Path) -> list[Path]:
+    """Rewrite every stale generated block of ``documents(repo)``; returns the files changed."""
+    changed = []
+    for path in documents(repo):
+        text = path.read_text()
+        new = refresh(text, results, str(path))
+        if new != text:
+            data = new.encode()
+            atomic_write(path, lambda f, data=data: f.write(data))
+            changed.append(path)
+    return changed
 
 
 def main(argv: list[str] | None = None) -> int:
-    """Entry point: publish one task's results and redraw its figure from the copies."""
+    """Entry point: publish one task's results, or (``--tables-only``) rewrite the docs' tables."""
     parser = argparse.ArgumentParser(
-        description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
+        prog="python -m experiments.publish",
+        description=__doc__,
+        formatter_class=argparse.RawDescriptionHelpFormatter,
     )
-    parser.add_argument("--task", required=True, help="task whose sweep results to publish")
+    parser.add_argument("--task", help="task whose sweep results to publish")
     parser.add_argument("--runs", default="runs", help="sweep output root (default: runs/)")
     parser.add_argument("--to", default="docs/results", help="destination root (docs/results)")
     parser.add_argument("--images", default="docs/images", help="figure directory (docs/images)")
+    parser.add_argument(
+        "--tables-only",
+        action="store_true",
+        help="copy nothing: rewrite the generated tables of README.md and docs/ from --to",
+    )
+    parser.add_argument(
+        "--check", action="store_true", help="with --tables-only: write nothing, exit 1 if stale"
+    )
+    parser.add_argument("--repo", default=".", help="where README.md and docs/ are (default .)")
     args = parser.parse_args(argv)
+    if args.tables_only:
+        return tables_main(Path(args.repo), Path(args.to), args.check)
+    if args.task is None:
+        parser.error("--task is required (or --tables-only)")
     published = publish_task(args.task, Path(args.runs), Path(args.to))
     from experiments.plot import plot_task
 
@@ -103,8 +397,26 @@ def main(argv: list[str] | None = None) -> int:
     for method, finished in published.items():
         state = "finished" if finished else "NOT finished (partial curves)"
         print(f"{args.task}/{method}: {state}", file=sys.stderr)
-    print(summary_table(Path(args.to) / args.task, list(published)), file=sys.stderr)
+    print(curve_kind(Path(args.to) / args.task), file=sys.stderr)
     print(json.dumps({"task": args.task, "methods": published, "figure": str(figure)}))
+    return 0
+
+
+def tables_main(repo: Path, results: Path, check: bool) -> int:
+    """``--tables-only``: rewrite (or with ``check`` only list) the stale tables."""
+    try:
+        if check:
+            stale = {
+                str(p): s for p in documents(repo) if (s := stale_blocks(p.read_text(), results))
+            }
+            for path, blocks in stale.items():
+                print(f"{path}: stale table(s) {', '.join(blocks)}", file=sys.stderr)
+            return 1 if stale else 0
+        for path in rewrite_tables(repo, results):
+            print(f"rewrote the tables of {path}", file=sys.stderr)
+    except ValueError as error:
+        print(f"error: {error}", file=sys.stderr)
+        return 1
     return 0
 
 

@@ -1,0 +1,127 @@
+"""The docs' tables of numbers are generated from the committed results (``make publish``), so a
+table in README.md or docs/ can never disagree with ``docs/results/``: each generated block is
+recomputed here and compared with the text, and a stale number is caught and rewritten."""
+
+from __future__ import annotations
+
+import json
+import re
+import shutil
+from pathlib import Path
+
+import pytest
+
+from experiments.publish import (
+    BLOCK,
+    documents,
+    refresh,
+    render,
+    rewrite_tables,
+    stale_blocks,
+    tables_main,
+)
+
+ROOT = Path(__file__).parent.parent
+RESULTS = ROOT / "docs" / "results"
+
+# Pages whose tables of run data must all be generated, and the blocks each must hold.
+REQUIRED = {
+    "README.md": {"cartpole:summary", "glucose:summary"},
+    "docs/results.md": {"pilot:runs"},
+    "docs/results-cartpole.md": {"cartpole:curve", "cartpole:timing"},
+    "docs/results-glucose.md": {"glucose:curve", "glucose:timing"},
+}
+
+
+def blocks(text: str) -> set[str]:
+    return {f"{m['source']}:{m['kind']}" for m in BLOCK.finditer(text)}
+
+
+def test_every_generated_table_equals_the_committed_data():
+    checked = 0
+    for path in documents(ROOT):
+        text = path.read_text()
+        stale = stale_blocks(text, RESULTS, str(path))
+        assert not stale, (
+            f"{path.relative_to(ROOT)}: tables {stale} differ from docs/results; "
+            "run `python -m experiments.publish --tables-only`"
+        )
+        assert refresh(text, RESULTS, str(path)) == text
+        checked += len(blocks(text))
+    assert checked >= sum(map(len, REQUIRED.values()))
+
+
+@pytest.mark.parametrize("page", sorted(REQUIRED))
+def test_results_pages_hold_their_generated_tables_and_no_hand_written_one(page):
+    text = (ROOT / page).read_text()
+    assert blocks(text) >= REQUIRED[page]
+    outside = BLOCK.sub("", text)
+    in_code = re.sub(r"```.*?```", "", outside, flags=re.S)
+    hand_made = [
+        line
+        for line in in_code.splitlines()
+        if line.startswith("|") and re.search(r"\d", line.replace("|", ""))
+    ]
+    assert not hand_made, f"{page}: a table with numbers outside a generated block: {hand_made}"
+
+
+def copy_docs(tmp_path: Path) -> Path:
+    """A repository with this one's README and results pages (the data stays where it is)."""
+    repo = tmp_path / "repo"
+    (repo / "docs").mkdir(parents=True)
+    for page in REQUIRED:
+        shutil.copy(ROOT / page, repo / page)
+    return repo
+
+
+def test_a_stale_number_is_detected_and_rewritten(tmp_path):
+    repo = copy_docs(tmp_path)
+    readme = repo / "README.md"
+    fresh = readme.read_text()
+    row = re.search(r"^\| AdaLam \| (\d+) ± ", fresh, flags=re.M)
+    assert row, "the README's cart-pole table has no AdaLam row"
+    wrong = str(int(row[1]) + 1)
+    stale = fresh[: row.start(1)] + wrong + fresh[row.end(1) :]
+    readme.write_text(stale)
+
+    assert stale_blocks(stale, RESULTS) == ["cartpole:summary"]
+    assert tables_main(repo, RESULTS, check=True) == 1
+    assert readme.read_text() == stale  # --check writes nothing
+    assert rewrite_tables(repo, RESULTS) == [readme]
+    assert readme.read_text() == fresh
+    assert tables_main(repo, RESULTS, check=True) == 0
+    assert rewrite_tables(repo, RESULTS) == []  # nothing left to rewrite
+
+
+def test_a_block_is_filled_from_empty_and_follows_the_data(tmp_path):
+    results = tmp_path / "results"
+    shutil.copytree(RESULTS / "glucose" / "autosafe", results / "toy" / "autosafe")
+    page = "intro\n\n<!-- table:toy:summary -->\n<!-- /table -->\n\nafter\n"
+    filled = refresh(page, results)
+    assert filled.startswith("intro\n\n<!-- table:toy:summary -->\n| method |")
+    assert filled.endswith("<!-- /table -->\n\nafter\n")
+    assert "| AutoSafe | -11.7 ± 1.1 | 0 |" in filled
+
+    # One seed's final evaluation moves: the table moves with it, and the old text is stale.
+    metrics = results / "toy" / "autosafe" / "metrics.jsonl"
+    rows = [json.loads(line) for line in metrics.read_text().splitlines()]
+    last = max(r["chunk"] for r in rows)
+    final = [r for r in rows if r["chunk"] == last]
+    for r in final:
+        if r["seed_index"] == 0:
+            r["eval_return"] -= 50.0
+    metrics.write_text("".join(json.dumps(r) + "\n" for r in rows))
+    mean = sum(r["eval_return"] for r in final) / len(final)
+    assert stale_blocks(filled, results) == ["toy:summary"]
+    assert f"| AutoSafe | {mean:.1f} ± " in refresh(filled, results)
+
+
+def test_indented_examples_are_not_blocks_and_bad_blocks_are_errors(tmp_path):
+    example = "    <!-- table:cartpole:summary -->\n    ...\n    <!-- /table -->\n"
+    assert refresh(example, RESULTS) == example
+    with pytest.raises(ValueError, match="no '<!-- /table -->'"):
+        refresh("<!-- table:cartpole:summary -->\n| a |\n", RESULTS)
+    with pytest.raises(ValueError, match=r"line 2: unknown table kind 'nope'"):
+        refresh("x\n<!-- table:cartpole:nope -->\n<!-- /table -->\n", RESULTS)
+    with pytest.raises(ValueError, match="no results directory"):
+        render(RESULTS, "no-such-task", "summary")
