@@ -38,6 +38,7 @@ def import_mjx_quietly() -> None:
 import_mjx_quietly()
 
 from envs_mjx.base import AutoResetWrapper, EnvState, SafeEnv  # noqa: E402
+from envs_mjx.ode_task import OdeTask  # noqa: E402
 from envs_mjx.registry import make, names, register  # noqa: E402
 
-__all__ = ["AutoResetWrapper", "EnvState", "SafeEnv", "make", "names", "register"]
+__all__ = ["AutoResetWrapper", "EnvState", "OdeTask", "SafeEnv", "make", "names", "register"]

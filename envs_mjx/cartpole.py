@@ -33,9 +33,8 @@ import jax.numpy as jnp
 import numpy as np
 from flax import struct
 
-from envs_mjx.base import EnvState, SafeEnv
-from envs_mjx.common import first_state, safety_rows, sample_ellipsoid, transition, violation
-from envs_mjx.integrate import zero_order_hold
+from envs_mjx.common import sample_ellipsoid
+from envs_mjx.ode_task import OdeTask
 from lmi.models import cartpole as cartpole_model
 
 
@@ -97,7 +96,7 @@ def reward(params: CartPoleParams, s: jax.Array, a: jax.Array) -> jax.Array:
     return jnp.exp(-params.reward_delta * distance) - params.action_penalty * jnp.sum(a**2)
 
 
-class CartPole(SafeEnv):
+class CartPole(OdeTask):
     """Cart-pole balancing (App. D.2.1). obs (9,), action (1,) force in N, e (4,)."""
 
     name: ClassVar[str] = "cartpole"
@@ -111,7 +110,6 @@ class CartPole(SafeEnv):
         from lmi.envelope import load_envelope  # numpy only
 
         super().__init__(CartPoleParams() if params is None else params)
-        self._rows, self._rhs = safety_rows(self.model)
         self.envelope = load_envelope(self.name)
         self._chol_q = np.linalg.cholesky(self.envelope.Q).astype(np.float32)
 
@@ -123,30 +121,25 @@ class CartPole(SafeEnv):
     def action_high(self) -> np.ndarray:
         return np.full((1,), self.params.force_limit, np.float32)
 
-    def _obs(self, s: jax.Array, e: jax.Array) -> jax.Array:
-        return jnp.concatenate([s[:2], jnp.sin(s[2:3]), jnp.cos(s[2:3]), s[3:4], e])
+    def initial_state(self, params: CartPoleParams, rng: jax.Array) -> jax.Array:
+        """A start uniform in the envelope scaled by ``init_scale``."""
+        return sample_ellipsoid(rng, self._chol_q, params.init_scale) + self.s_star
 
-    def reset(self, rng: jax.Array, params: CartPoleParams | None = None) -> EnvState:
-        """A start uniform in the envelope scaled by ``init_scale``. rng: PRNG key."""
-        params = self.params if params is None else params
-        e = sample_ellipsoid(rng, self._chol_q, params.init_scale)
-        s = e + self.s_star
-        return first_state(s, self._obs(s, e), e)
+    def dynamics(self, params: CartPoleParams, s: jax.Array, a: jax.Array) -> jax.Array:
+        return dynamics(params, s, a)
 
-    def step(
-        self, state: EnvState, action: jax.Array, params: CartPoleParams | None = None
-    ) -> EnvState:
-        """Advance 0.02 s. action: (1,) force in N, clipped to +-force_limit."""
-        params = self.params if params is None else params
-        a = jnp.clip(action, -params.force_limit, params.force_limit)
-        s = zero_order_hold(
-            lambda x, u: dynamics(params, x, u),
-            state.pipeline_state,
-            a,
-            params.control_period,
-            params.substeps,
-        )
+    def observe(
+        self, params: CartPoleParams, s: jax.Array, previous: jax.Array
+    ) -> tuple[jax.Array, jax.Array]:
+        """``(x, x_dot, sin theta, cos theta, theta_dot, e)`` (9,) and e (4,)."""
         e = s - self.s_star
-        violated = violation(self._rows, self._rhs, e)
-        r = reward(params, s, a)
-        return transition(state, s, self._obs(s, e), e, r, violated, params.episode_length)
+        return jnp.concatenate([s[:2], jnp.sin(s[2:3]), jnp.cos(s[2:3]), s[3:4], e]), e
+
+    def reward(
+        self, params: CartPoleParams, s: jax.Array, a: jax.Array, violated: jax.Array
+    ) -> jax.Array:
+        return reward(params, s, a)
+
+    def clip_action(self, params: CartPoleParams, action: jax.Array) -> jax.Array:
+        """The force clipped to ``+-force_limit`` of ``params`` (vmappable)."""
+        return jnp.clip(action, -params.force_limit, params.force_limit)

@@ -30,9 +30,7 @@ import jax.numpy as jnp
 import numpy as np
 from flax import struct
 
-from envs_mjx.base import EnvState, SafeEnv
-from envs_mjx.common import first_state, safety_rows, transition, violation
-from envs_mjx.integrate import zero_order_hold
+from envs_mjx.ode_task import OdeTask
 from lmi.models import glucose as glucose_model
 
 OBS_SCALE = np.array([100.0, 10.0, 1000.0, 100.0, 0.01, 10.0], dtype=np.float32)
@@ -102,8 +100,11 @@ def magni_risk(g: jax.Array) -> jax.Array:
     return 10.0 * (MAGNI_C0 * (jnp.log(g) ** MAGNI_C1 - MAGNI_C2)) ** 2
 
 
-class Glucose(SafeEnv):
-    """Blood-glucose regulation with insulin (App. D.2.2). obs (6,), action (1,), e (3,)."""
+class Glucose(OdeTask):
+    """Blood-glucose regulation with insulin (App. D.2.2). obs (6,), action (1,), e (3,).
+
+    The pipeline state is (G, X, I, t): the model's state with the time since the episode
+    start appended (the meal term depends on it)."""
 
     name: ClassVar[str] = "glucose"
     params_type: ClassVar[type] = GlucoseParams
@@ -114,7 +115,6 @@ class Glucose(SafeEnv):
 
     def __init__(self, params: GlucoseParams | None = None) -> None:
         super().__init__(GlucoseParams() if params is None else params)
-        self._rows, self._rhs = safety_rows(self.model)
 
     @property
     def action_low(self) -> np.ndarray:
@@ -124,38 +124,34 @@ class Glucose(SafeEnv):
     def action_high(self) -> np.ndarray:
         return np.full((1,), self.params.insulin_max, np.float32)
 
-    def _obs(self, params: GlucoseParams, ps: jax.Array, dg: jax.Array) -> jax.Array:
-        e = ps[:3] - self.s_star
-        raw = jnp.concatenate([jnp.stack([ps[0], dg, ps[3] - params.meal_time]), e])
-        return raw / OBS_SCALE
-
-    def reset(self, rng: jax.Array, params: GlucoseParams | None = None) -> EnvState:
-        """Fasting state with uniform noise on G at t = 0. rng: PRNG key."""
-        params = self.params if params is None else params
+    def initial_state(self, params: GlucoseParams, rng: jax.Array) -> jax.Array:
+        """Fasting state with uniform noise on G at t = 0."""
         noise = jax.random.uniform(rng, (), minval=-1.0, maxval=1.0) * params.init_glucose_noise
-        ps = jnp.stack(
+        return jnp.stack(
             [params.g_basal + noise, jnp.zeros(()), jnp.asarray(params.i_basal), jnp.zeros(())]
         ).astype(jnp.float32)
-        obs = self._obs(params, ps, jnp.zeros((), jnp.float32))
-        return first_state(ps, obs, ps[:3] - self.s_star)
 
-    def step(
-        self, state: EnvState, action: jax.Array, params: GlucoseParams | None = None
-    ) -> EnvState:
-        """Advance 10 minutes. action: (1,) insulin rate, clipped to [0, insulin_max]."""
-        params = self.params if params is None else params
-        a = jnp.clip(action, 0.0, params.insulin_max)
+    def dynamics(self, params: GlucoseParams, z: jax.Array, a: jax.Array) -> jax.Array:
+        """d/dt of (G, X, I, t) (4,): the minimal model and the clock."""
+        return jnp.concatenate([dynamics(params, z[:3], a, z[3]), jnp.ones((1,))])
 
-        def augmented(z: jax.Array, a_: jax.Array) -> jax.Array:
-            return jnp.concatenate([dynamics(params, z[:3], a_, z[3]), jnp.ones((1,))])
-
-        ps = zero_order_hold(
-            augmented, state.pipeline_state, a, params.control_period, params.substeps
-        )
+    def observe(
+        self, params: GlucoseParams, ps: jax.Array, previous: jax.Array
+    ) -> tuple[jax.Array, jax.Array]:
+        """The scaled (G, dG, t - meal_time, e) (6,) and e (3,); dG is 0 at reset."""
         e = ps[:3] - self.s_star
-        violated = violation(self._rows, self._rhs, e)
-        reward = jnp.where(
+        dg = ps[0] - previous[0]
+        raw = jnp.concatenate([jnp.stack([ps[0], dg, ps[3] - params.meal_time]), e])
+        return raw / OBS_SCALE, e
+
+    def reward(
+        self, params: GlucoseParams, ps: jax.Array, a: jax.Array, violated: jax.Array
+    ) -> jax.Array:
+        """``-reward_scale * Magni risk``, or ``-violation_penalty`` on a violation."""
+        return jnp.where(
             violated > 0.5, -params.violation_penalty, -params.reward_scale * magni_risk(ps[0])
         )
-        obs = self._obs(params, ps, ps[0] - state.pipeline_state[0])
-        return transition(state, ps, obs, e, reward, violated, params.episode_length)
+
+    def clip_action(self, params: GlucoseParams, action: jax.Array) -> jax.Array:
+        """The insulin rate clipped to ``[0, insulin_max]`` of ``params`` (vmappable)."""
+        return jnp.clip(action, 0.0, params.insulin_max)

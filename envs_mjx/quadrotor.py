@@ -31,16 +31,17 @@ import jax.numpy as jnp
 import numpy as np
 from flax import struct
 
-from envs_mjx.base import EnvState, SafeEnv
-from envs_mjx.common import first_state, transition
+from envs_mjx.common import safety_rows
 from envs_mjx.integrate import zero_order_hold
+from envs_mjx.ode_task import OdeTask
 from lmi.models import quadrotor as qm
 
 OBS_SCALE = np.asarray(qm.model().state_scale, dtype=np.float32)
 """(12,) divisor of the state and of ``e`` in the observation."""
 
-_POSITION_LOW = np.asarray(qm.POSITION_LOW, dtype=np.float32)
-_POSITION_HIGH = np.asarray(qm.POSITION_HIGH, dtype=np.float32)
+_ROWS, _RHS = safety_rows(qm.model())  # 6 position rows, then 4 attitude rows
+_S_STAR = np.asarray(qm.model().s_star, dtype=np.float32)
+_POSITION_ROWS = 6
 
 
 @struct.dataclass
@@ -137,15 +138,16 @@ def dynamics(params: QuadrotorParams, s: jax.Array, a: jax.Array) -> jax.Array:
 
 
 def violation(s: jax.Array) -> jax.Array:
-    """() float32, 1.0 when s (12,) is outside the safety set (or not finite).
+    """() float32, 1.0 when s (12,) breaks one of the model's safety rows (or is not finite).
 
-    Safe: ``-5 < x, y < 5``, ``0 < z < 5``, ``|roll| <= ATTITUDE_LIMIT``, ``|pitch| <= ...``.
+    Safe: ``-5 < x, y < 5``, ``0 < z < 5``, ``|roll| <= ATTITUDE_LIMIT``, ``|pitch| <= ...``: the
+    rows of ``lmi.models.quadrotor``, with the position box open (touching the ground at z = 0
+    is a crash), so its six rows break on equality and the attitude rows only past it.
     """
-    pos = s[0:3]
-    outside = jnp.any(pos <= _POSITION_LOW) | jnp.any(pos >= _POSITION_HIGH)
-    tilted = jnp.any(jnp.abs(s[3:5]) > qm.ATTITUDE_LIMIT)
+    over = jnp.asarray(_ROWS) @ (s - jnp.asarray(_S_STAR)) - jnp.asarray(_RHS)
+    outside = jnp.any(over[:_POSITION_ROWS] >= 0.0) | jnp.any(over[_POSITION_ROWS:] > 0.0)
     broken = ~jnp.all(jnp.isfinite(s))
-    return (outside | tilted | broken).astype(jnp.float32)
+    return (outside | broken).astype(jnp.float32)
 
 
 def wrap_yaw(s: jax.Array) -> jax.Array:
@@ -154,7 +156,7 @@ def wrap_yaw(s: jax.Array) -> jax.Array:
     return s.at[5].set(yaw)
 
 
-class Quadrotor(SafeEnv):
+class Quadrotor(OdeTask):
     """The 3D quadrotor goal-reaching task (see the module docstring)."""
 
     name: ClassVar[str] = "quadrotor"
@@ -172,22 +174,8 @@ class Quadrotor(SafeEnv):
     def action_high(self) -> np.ndarray:
         return np.full(4, self.params.f_max, dtype=np.float32)
 
-    def observe(self, s: jax.Array) -> tuple[jax.Array, jax.Array]:
-        """Observation (24,) and envelope coordinates e (12,) of state s (12,)."""
-        e = s - jnp.asarray(self.s_star)
-        scale = jnp.asarray(OBS_SCALE)
-        return jnp.concatenate([s / scale, e / scale]), e
-
-    def reward(self, params: QuadrotorParams, s: jax.Array, a: jax.Array) -> jax.Array:
-        """() reward of arriving in s (12,) under thrusts a (4,) (see the module docstring)."""
-        dist2 = jnp.sum((s[0:3] - jnp.asarray(params.goal, dtype=jnp.float32)) ** 2)
-        a_star = jnp.asarray(self.a_star)
-        effort = jnp.sum(((a - a_star) / a_star) ** 2)
-        return jnp.exp(-params.alpha * dist2 - params.beta * effort)
-
-    def reset(self, rng: jax.Array, params: QuadrotorParams | None = None) -> EnvState:
-        """Hover-still start at ``params.start`` plus uniform noise. rng: PRNG key."""
-        params = self.params if params is None else params
+    def initial_state(self, params: QuadrotorParams, rng: jax.Array) -> jax.Array:
+        """Hover-still start at ``params.start`` plus uniform noise."""
         half = jnp.concatenate(
             [
                 jnp.full(3, params.init_pos_noise),
@@ -197,23 +185,40 @@ class Quadrotor(SafeEnv):
         )
         noise = jax.random.uniform(rng, (12,), minval=-1.0, maxval=1.0) * half
         s = jnp.zeros(12).at[0:3].set(jnp.asarray(params.start)) + noise
-        s = s.astype(jnp.float32)
-        obs, e = self.observe(s)
-        return first_state(s, obs, e)
+        return s.astype(jnp.float32)
 
-    def step(
-        self, state: EnvState, action: jax.Array, params: QuadrotorParams | None = None
-    ) -> EnvState:
-        """One 20 ms control step with thrusts action (4,) in N (clipped to [0, f_max])."""
-        params = self.params if params is None else params
-        a = jnp.clip(action.astype(jnp.float32), 0.0, params.f_max)
-        s = zero_order_hold(
-            lambda x, u: dynamics(params, x, u), state.pipeline_state, a, params.dt, params.substeps
+    def dynamics(self, params: QuadrotorParams, s: jax.Array, a: jax.Array) -> jax.Array:
+        return dynamics(params, s, a)
+
+    def advance(self, params: QuadrotorParams, s: jax.Array, a: jax.Array) -> jax.Array:
+        """One 20 ms step (``params.dt``, RK4 substeps), yaw wrapped to [-pi, pi)."""
+        return wrap_yaw(
+            zero_order_hold(lambda x, u: dynamics(params, x, u), s, a, params.dt, params.substeps)
         )
-        s = wrap_yaw(s)
-        obs, e = self.observe(s)
-        reward = self.reward(params, s, a)
-        return transition(state, s, obs, e, reward, violation(s), params.episode_length)
+
+    def observe(
+        self, params: QuadrotorParams, s: jax.Array, previous: jax.Array
+    ) -> tuple[jax.Array, jax.Array]:
+        """Observation (24,) and envelope coordinates e (12,) of state s (12,)."""
+        e = s - jnp.asarray(self.s_star)
+        scale = jnp.asarray(OBS_SCALE)
+        return jnp.concatenate([s / scale, e / scale]), e
+
+    def reward(
+        self, params: QuadrotorParams, s: jax.Array, a: jax.Array, violated: jax.Array
+    ) -> jax.Array:
+        """() reward of arriving in s (12,) under thrusts a (4,) (see the module docstring)."""
+        dist2 = jnp.sum((s[0:3] - jnp.asarray(params.goal, dtype=jnp.float32)) ** 2)
+        a_star = jnp.asarray(self.a_star)
+        effort = jnp.sum(((a - a_star) / a_star) ** 2)
+        return jnp.exp(-params.alpha * dist2 - params.beta * effort)
+
+    def violation(self, params: QuadrotorParams, s: jax.Array, e: jax.Array) -> jax.Array:
+        return violation(s)
+
+    def clip_action(self, params: QuadrotorParams, action: jax.Array) -> jax.Array:
+        """Thrusts clipped to ``[0, f_max]`` of ``params`` (vmappable)."""
+        return jnp.clip(action.astype(jnp.float32), 0.0, params.f_max)
 
 
 __all__ = [

@@ -221,7 +221,7 @@ class Quadruped(SafeEnv):
                 f"{self.mj_model.hfield_size[0, :2]}; envs_mjx.quadruped expects "
                 f"{(HFIELD_NROW, HFIELD_NCOL)} of {HFIELD_SIZE}"
             )
-        self._rows, self._rhs = safety_rows(self.model)
+        self.safety_rows, self.safety_rhs = safety_rows(self.model)
         lower, upper = qm.state_bounds()
         self._half = np.minimum(-lower, upper).astype(np.float32)
 
@@ -315,7 +315,8 @@ class Quadruped(SafeEnv):
         reward = task_reward(body, goal, picked, delivered, params)
         broken = ~jnp.all(jnp.isfinite(data.qpos)) | ~jnp.all(jnp.isfinite(data.qvel))
         violated = jnp.maximum(
-            violation(self._rows, self._rhs, envelope_coords(body)), broken.astype(jnp.float32)
+            violation(self.safety_rows, self.safety_rhs, envelope_coords(body)),
+            broken.astype(jnp.float32),
         )
         stepped = ControlCarry(
             data,

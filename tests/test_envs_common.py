@@ -77,9 +77,11 @@ def test_violation_terminates_and_resets(wrapped):
     assert float(out.violation) == 1.0 and float(out.truncation) == 0.0
     assert float(out.done) == 1.0
     final_e = np.asarray(out.info["final_safety_state"])
-    assert np.any(env._rows @ final_e > env._rhs)  # the stored final state is the violating one
+    assert np.any(
+        env.safety_rows @ final_e > env.safety_rhs
+    )  # the stored final state is the violating one
     assert int(out.steps) == 0
-    assert not np.any(env._rows @ np.asarray(out.safety_state) > env._rhs)
+    assert not np.any(env.safety_rows @ np.asarray(out.safety_state) > env.safety_rhs)
 
 
 def test_episodes_continue_across_many_resets(wrapped):
