@@ -137,7 +137,9 @@ class TrainConfig:
         if "hidden" in d:
             d["hidden"] = tuple(d["hidden"])
         if "env_overrides" in d:
-            d["env_overrides"] = tuple(tuple(kv) for kv in d["env_overrides"])
+            d["env_overrides"] = tuple(
+                (k, tuple(v) if isinstance(v, list) else v) for k, v in d["env_overrides"]
+            )
         return cls(**d)
 
     def differences(self, other: TrainConfig) -> list[str]:

@@ -110,6 +110,16 @@ def add_run_options(parser: argparse.ArgumentParser) -> None:
     )
     parser.add_argument("--seed", type=int, default=0, help="base seed (seed i = base + i)")
     parser.add_argument(
+        "--env",
+        dest="env_settings",
+        action="append",
+        default=[],
+        metavar="KEY=VALUE",
+        help="set a parameter of the task's environment, e.g. --env x_goal=0.2 (repeatable; a "
+        "tuple is comma-separated: --env goal=1,1,2). Recorded in config.json, and part of the "
+        "run directory's name (<out>/<task>/<method>@x_goal=0.2), so variants never collide",
+    )
+    parser.add_argument(
         "--set",
         dest="settings",
         action="append",
@@ -169,6 +179,8 @@ def sweep_config(args: argparse.Namespace, method: str) -> TrainConfig:
     if args.warmup_actions is not None:
         overrides["warmup_actions"] = args.warmup_actions
     overrides.update(parse_settings(args.settings))
+    if args.env_settings:
+        overrides["env_overrides"] = parse_env_settings(args.task, args.env_settings)
     try:
         return paper_config(args.task, method, **overrides)
     except ValueError as error:
@@ -200,7 +212,7 @@ def parse_settings(settings: list[str]) -> dict:
     return values
 
 
-def parse_field_value(name: str, raw: str, default: object):
+def parse_field_value(name: str, raw: str, default: object, option: str = "--set"):
     """``raw`` as the type of the field's ``default``: bool (true/false), int, float, a tuple of
     ints (comma-separated), a str, or ``none`` for a field whose default is None."""
     try:
@@ -216,7 +228,60 @@ def parse_field_value(name: str, raw: str, default: object):
     except ValueError:
         kind = "a tuple of ints" if isinstance(default, tuple) else type(default).__name__
         kind = "none or a float" if default is None else kind
-        raise SystemExit(f"error: --set {name}={raw!r}: expected {kind}") from None
+        raise SystemExit(f"error: {option} {name}={raw!r}: expected {kind}") from None
+
+
+def parse_env_settings(task: str, settings: list[str]) -> tuple[tuple[str, object], ...]:
+    """``["x_goal=0.2"]`` -> ``(("x_goal", 0.2),)``, sorted by name, each value parsed as the
+    type of the task's params field; a one-line error names a bad entry and the valid names."""
+    from envs_mjx.registry import env_class
+
+    try:
+        fields = {f.name: f for f in dataclasses.fields(env_class(task).params_type)}
+    except ValueError as error:
+        raise SystemExit(f"error: {error}") from None
+    values: dict = {}
+    for text in settings:
+        name, sep, raw = (part.strip() for part in text.partition("="))
+        if not sep or not raw:
+            raise SystemExit(f"error: --env {text!r}: expected KEY=VALUE")
+        if name == "episode_length":
+            raise SystemExit("error: --env episode_length: use --set episode_length=N")
+        settable = {n: f.default for n, f in fields.items() if env_settable(n, f.default)}
+        if name not in settable:
+            valid = ", ".join(settable)
+            raise SystemExit(f"error: --env {name!r} is not a {task} parameter; valid: {valid}")
+        if name in values:
+            raise SystemExit(f"error: --env {name} given twice")
+        values[name] = parse_env_value(name, raw, settable[name])
+    return tuple(sorted(values.items()))
+
+
+def env_settable(name: str, default: object) -> bool:
+    """A params field ``--env`` can set: a number, a bool or a tuple of numbers (not the episode
+    length, which is the run's, nor nested parameter groups)."""
+    return name != "episode_length" and isinstance(default, (int, float, tuple))
+
+
+def parse_env_value(name: str, raw: str, default: object) -> object:
+    """``raw`` as the type of ``default``; a tuple is comma-separated, of the same length."""
+    if not isinstance(default, tuple):
+        return parse_field_value(name, raw, default, option="--env")
+    parts = raw.split(",")
+    if len(parts) != len(default):
+        raise SystemExit(
+            f"error: --env {name}={raw!r}: expected {len(default)} comma-separated numbers"
+        )
+    return tuple(parse_field_value(name, part, 0.0, option="--env") for part in parts)
+
+
+def run_name(config: TrainConfig) -> str:
+    """The run directory's name: the method, then ``@key=value`` per environment override."""
+    parts = [config.method]
+    for name, value in config.env_overrides:
+        text = "_".join(map(str, value)) if isinstance(value, tuple) else str(value)
+        parts.append(f"{name}={text}")
+    return "@".join(parts)
 
 
 def writable_root(out: Path) -> Path:
@@ -304,11 +369,11 @@ def main(argv: list[str] | None = None) -> int:
         raise SystemExit(
             f"error: unknown task {args.task!r}; known tasks: {', '.join(task_names())}"
         )
+    if args.verbose:
+        os.environ["AUTOSAFE_VERBOSE"] = "1"  # read when envs_mjx is first imported, below
     methods = parse_methods(args.methods)
     configs = [sweep_config(args, method) for method in methods]  # all checked before any runs
     out = writable_root(Path(args.out))
-    if args.verbose:
-        os.environ["AUTOSAFE_VERBOSE"] = "1"  # read when envs_mjx is first imported, below
     use_cpu_devices(args.devices)
     from autosafe_jax.grid import group_runs
     from autosafe_jax.runner import enable_compile_cache
@@ -317,7 +382,8 @@ def main(argv: list[str] | None = None) -> int:
     if args.compile_cache != "none":
         enable_compile_cache(args.compile_cache or out / ".jax_cache")
     started = time.perf_counter()
-    left = [seed_steps_left(c, out / args.task / c.method) for c in configs]
+    run_dirs = [out / args.task / run_name(c) for c in configs]
+    left = [seed_steps_left(c, d) for c, d in zip(configs, run_dirs, strict=True)]
     print(
         f"sweep {args.task}: {', '.join(methods)} x {args.seeds} seeds; {sum(left):.3g} "
         f"seed-steps to train ({sum(c.seeds * c.total_steps for c in configs):.3g} in all)",
@@ -326,10 +392,9 @@ def main(argv: list[str] | None = None) -> int:
     for config in configs:
         if (warning := warmup_warning(config)) is not None:
             print(warning, file=sys.stderr)
-    run_dirs = [out / args.task / c.method for c in configs]
-    for config, run_dir in zip(configs, run_dirs, strict=True):
+    for run_dir in run_dirs:
         if (run_dir / "done.json").exists():
-            print(f"[{args.task}/{config.method}] already finished in {run_dir}", file=sys.stderr)
+            print(f"[{args.task}/{run_dir.name}] already finished in {run_dir}", file=sys.stderr)
     if args.one_method_at_a_time:
         programs = [[i] for i, d in enumerate(run_dirs) if not (d / "done.json").exists()]
     else:

@@ -118,3 +118,49 @@ def test_an_unwritable_results_root_is_one_line_naming_it(tmp_path):
     text = str(raised.value)
     assert "\n" not in text and f"--out '{blocker / 'runs'}'" in text
     assert "expected a writable directory" in text
+
+
+def test_env_settings_reach_the_env_are_recorded_and_name_the_run_directory():
+    from autosafe_jax.config import TrainConfig
+    from autosafe_jax.tasks import make_env
+    from experiments.sweep import build_parser, run_name, sweep_config
+
+    args = build_parser().parse_args(
+        ["--task", "cartpole", "--env", "x_goal=0.2", "--env", "cart_mass=2"]
+    )
+    config = sweep_config(args, "autosafe")
+    assert config.env_overrides == (("cart_mass", 2.0), ("x_goal", 0.2))
+    assert TrainConfig.from_dict(json.loads(json.dumps(config.to_dict()))) == config
+    assert make_env(config).params.x_goal == 0.2 and make_env(config).params.cart_mass == 2.0
+    assert run_name(config) == "autosafe@cart_mass=2.0@x_goal=0.2"
+    other = sweep_config(
+        build_parser().parse_args(["--task", "cartpole", "--env", "x_goal=0.3"]), "autosafe"
+    )
+    assert run_name(other) != run_name(config)
+    assert run_name(sweep_config(build_parser().parse_args(["--task", "cartpole"]), "sac")) == "sac"
+    tuple_args = build_parser().parse_args(["--task", "quadrotor", "--env", "goal=1,1,2"])
+    goal = sweep_config(tuple_args, "sac")
+    assert (
+        goal.env_overrides == (("goal", (1.0, 1.0, 2.0)),)
+        and run_name(goal) == "sac@goal=1.0_1.0_2.0"
+    )
+    assert TrainConfig.from_dict(json.loads(json.dumps(goal.to_dict()))) == goal
+
+
+@pytest.mark.parametrize(
+    "task, setting, message",
+    [
+        ("cartpole", "x_gol=1", "'x_gol' is not a cartpole parameter; valid: cart_mass"),
+        ("cartpole", "x_goal=far", "--env x_goal='far': expected float"),
+        ("cartpole", "x_goal", "expected KEY=VALUE"),
+        ("cartpole", "episode_length=9", "use --set episode_length=N"),
+        ("quadrotor", "goal=1,2", "expected 3 comma-separated numbers"),
+        ("quadruped", "control=1", "'control' is not a quadruped parameter"),
+    ],
+)
+def test_bad_env_settings_are_one_line_errors_naming_them(task, setting, message):
+    from experiments.sweep import build_parser, sweep_config
+
+    args = build_parser().parse_args(["--task", task, "--env", setting])
+    with pytest.raises(SystemExit, match=message):
+        sweep_config(args, "sac")

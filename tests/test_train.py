@@ -4,6 +4,8 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import subprocess
+import sys
 
 import jax
 import jax.numpy as jnp
@@ -382,3 +384,13 @@ def test_damaged_run_files_are_named_and_a_finished_history_is_rebuilt(tmp_path)
         run(config, run_dir, log=lambda _: None)
     with pytest.raises(ValueError, match=r"config.json is damaged"):
         load_policy(run_dir)
+
+
+def test_a_sweep_with_an_env_setting_trains_in_its_own_directory(tmp_path):
+    command = [sys.executable, "-m", "experiments.sweep", "--task", "glucose", "--methods", "sac"]
+    command += ["--seeds", "1", "--steps", "200", "--warmup-steps", "100", "--no-plot"]
+    command += ["--env", "meal_size=2.5", "--out", str(tmp_path)]
+    subprocess.run(command, capture_output=True, text=True, check=True, timeout=900)
+    run = tmp_path / "glucose" / "sac@meal_size=2.5"
+    assert (run / "done.json").exists() and not (tmp_path / "glucose" / "sac").exists()
+    assert json.loads((run / "config.json").read_text())["env_overrides"] == [["meal_size", 2.5]]
