@@ -337,7 +337,9 @@ def evaluate(
     """Deterministic episodes (``config.eval_episodes`` in parallel, full length) with the
     method's state and schedules at ``progress`` (defaults: its initial state, 0).
 
-    Returns mean return, number of episodes that ended in a violation, mean lam.
+    Returns mean return, number of episodes that ended in a violation, and mean lam: each
+    episode's lam summed over its steps and divided by ``episode_length`` (an episode that ended
+    early counts zero for the steps it did not run), averaged over the episodes.
     """
     config, method, env = parts.config, parts.method, parts.env
     method_state = method.init_state() if method_state is None else method_state
