@@ -19,6 +19,7 @@ for the independent check in :mod:`lmi.verify`. cvxpy is imported only inside :f
 from __future__ import annotations
 
 import time as _time
+from collections.abc import Sequence
 
 import numpy as np
 
@@ -258,25 +259,16 @@ def _pick_solver(solver: str) -> tuple[str, list[str]]:
     )
 
 
-def _lmi_problem(A, B, state_a, action_b, time, decay_rate, lyap_margin, dt):
-    """cvxpy problem in scaled coordinates; returns ``(problem, Q, R)``."""
+def _lmi_problem(systems, state_a, action_b, time, decay_rate, lyap_margin, dt):
+    """cvxpy problem in scaled coordinates: one Lyapunov LMI per ``(A, B)`` of ``systems`` (the
+    nominal model, then any vertices of an uncertain range) on the shared ``Q``, ``R``; returns
+    ``(problem, Q, R)``."""
     import cvxpy as cp
 
-    n, m = B.shape
+    n, m = systems[0][1].shape
     Q = cp.Variable((n, n), symmetric=True, name="Q")
     R = cp.Variable((m, n), name="R")
-    cons = []
-    if time == "continuous":
-        # The strictness margin is an extra decay rate lyap_margin / dt (V loses a fraction
-        # >= 2 lyap_margin per control period): -eps Q, unlike -eps I, is invariant under the
-        # scaling, so loose bounds (tiny Q entries in scaled units) are not penalised.
-        rate = decay_rate + lyap_margin / dt
-        L = A @ Q + B @ R + rate * Q  # L + L' = AQ + QA' + BR + R'B' + 2 rate Q
-        cons.append(L + L.T << 0)
-    else:
-        Y = A @ Q + B @ R
-        M = cp.bmat([[(1 - decay_rate - lyap_margin) * Q, Y.T], [Y, Q]])
-        cons.append(0.5 * (M + M.T) >> 0)
+    cons = [_lyapunov_constraint(A, B, Q, R, time, decay_rate, lyap_margin, dt) for A, B in systems]
     for a in state_a:
         cons.append(a @ Q @ a <= 1)
     for b in action_b:
@@ -284,6 +276,22 @@ def _lmi_problem(A, B, state_a, action_b, time, decay_rate, lyap_margin, dt):
         M = cp.bmat([[np.ones((1, 1)), bR], [bR.T, Q]])
         cons.append(0.5 * (M + M.T) >> 0)
     return cp.Problem(cp.Maximize(cp.log_det(Q)), cons), Q, R
+
+
+def _lyapunov_constraint(A, B, Q, R, time, decay_rate, lyap_margin, dt):
+    """The decrease condition of ``V = e'Q^-1 e`` under ``u = R Q^-1 e`` for one ``(A, B)``."""
+    import cvxpy as cp
+
+    if time == "continuous":
+        # The strictness margin is an extra decay rate lyap_margin / dt (V loses a fraction
+        # >= 2 lyap_margin per control period): -eps Q, unlike -eps I, is invariant under the
+        # scaling, so loose bounds (tiny Q entries in scaled units) are not penalised.
+        rate = decay_rate + lyap_margin / dt
+        L = A @ Q + B @ R + rate * Q  # L + L' = AQ + QA' + BR + R'B' + 2 rate Q
+        return L + L.T << 0
+    Y = A @ Q + B @ R
+    M = cp.bmat([[(1 - decay_rate - lyap_margin) * Q, Y.T], [Y, Q]])
+    return 0.5 * (M + M.T) >> 0
 
 
 def _status_error(status: str | None, task: str) -> SolveError | None:
@@ -326,79 +334,48 @@ def solve(
     tol: float = 1e-6,
     solver_options: dict | None = None,
     verbose: bool = False,
+    vertices: Sequence[LinearModel] = (),
 ) -> tuple[Envelope, dict]:
     """Solve the envelope LMI for ``model`` (A (n, n), B (n, m)) and verify it independently.
 
-    ``solver``: "CLARABEL" (default; falls back to SCS only when Clarabel is not installed) or
-    "SCS" (run with ``SCS_OPTIONS`` unless ``solver_options`` overrides them). Returns the
-    :class:`Envelope` and a JSON-able report. Raises :class:`ModelError`,
-    :class:`SolverUnavailableError`, :class:`InfeasibleError`, :class:`SolveError` or
-    :class:`lmi.verify.VerificationError`.
+    ``vertices``: models of the same task at the corners of an uncertain parameter range
+    (``lmi.robust.vertex_models``); the envelope then satisfies the decrease condition of every
+    one of them as well as the nominal's (a robust, polytopic envelope; the rows are the
+    nominal's) and is verified at each. ``solver``: "CLARABEL" (default; falls back to SCS only
+    when Clarabel is not installed) or "SCS" (run with ``SCS_OPTIONS`` unless ``solver_options``
+    overrides them). Returns the :class:`Envelope` and a JSON-able report. Raises
+    :class:`ModelError`, :class:`SolverUnavailableError`, :class:`InfeasibleError`,
+    :class:`SolveError` or :class:`lmi.verify.VerificationError`.
     """
-    import cvxpy as cp
-
     check_model(model)
+    for index, vertex in enumerate(vertices):
+        check_vertex(model, vertex, index)
     used, _ = _pick_solver(solver)
-    A = np.asarray(model.A, np.float64)
-    B = np.asarray(model.B, np.float64)
     ds, du = default_scales(model)
-    A_hat = A * ds[None, :] / ds[:, None]
-    B_hat = B * du[None, :] / ds[:, None]
-    state_rows = np.asarray(model.state_rows, np.float64)
-    state_rhs = np.asarray(model.state_rhs, np.float64)
-    action_rows = np.asarray(model.action_rows, np.float64)
-    action_rhs = np.asarray(model.action_rhs, np.float64)
-    state_a = state_rows * ds[None, :] / (model.shrink * state_rhs[:, None])
-    action_b = action_rows * du[None, :] / action_rhs[:, None]
-
+    state_a, action_b = _scaled_rows(model, ds, du)
+    systems = [_scaled_system(m, ds, du) for m in (model, *vertices)]
     problem, Qv, Rv = _lmi_problem(
-        A_hat, B_hat, state_a, action_b, model.time, model.decay_rate, lyap_margin, model.dt
+        systems, state_a, action_b, model.time, model.decay_rate, lyap_margin, model.dt
     )
     opts = dict(SCS_OPTIONS) if used == "SCS" else {}
     opts.update(solver_options or {})
-    t0 = _time.perf_counter()
-    try:
-        problem.solve(solver=used, verbose=verbose, **opts)
-    except cp.error.SolverError as exc:
-        raise SolveError(
-            f"{used} failed on {model.name!r} ({exc}); the LMI may be numerically infeasible "
-            "(decay_rate too large for the action limits, bound rows far looser than the "
-            "envelope) or badly scaled (pass state_scale/action_scale)"
-        ) from exc
-    wall = _time.perf_counter() - t0
+    wall = _run_solver(problem, used, model.name, verbose, opts)
     status = problem.status
     if Qv.value is None or Rv.value is None:
-        raise _status_error(status, model.name) or SolveError(
+        error = _status_error(status, model.name) or SolveError(
             f"{used} returned status {status!r} but no solution"
         )
-
-    Q_hat = 0.5 * (Qv.value + Qv.value.T)
-    P_hat = symmetric_inverse(Q_hat)
-    K_hat = Rv.value @ P_hat
-    P = P_hat / ds[:, None] / ds[None, :]
-    envelope = Envelope(
-        task=model.name,
-        P=0.5 * (P + P.T),
-        K=du[:, None] * K_hat / ds[None, :],
-        s_star=np.asarray(model.s_star, np.float64),
-        a_star=np.asarray(model.a_star, np.float64),
-        state_rows=state_rows,
-        state_rhs=state_rhs,
-        action_rows=action_rows,
-        action_rhs=action_rhs,
-        dt=float(model.dt),
-        time=model.time,
-        shrink=float(model.shrink),
-        decay_rate=float(model.decay_rate),
-        safety_rows_count=int(
-            model.safety_rows_count if model.safety_rows_count is not None else len(state_rhs)
-        ),
-        state_names=tuple(model.state_names),
-        action_names=tuple(model.action_names),
-        A=A,
-        B=B,
-    )
-    margins = accept_solution(status, envelope, model, tol)
+        if vertices and isinstance(error, InfeasibleError):
+            error = InfeasibleError(_vertex_diagnosis(model, vertices, solver, lyap_margin))
+        raise error
+    envelope = _envelope_from(model, Qv.value, Rv.value, ds, du)
+    try:
+        margins = accept_solution(status, envelope, model, tol)
+    except VerificationError as error:
+        if not vertices:
+            raise
+        # An inaccurate answer that fails the check: the shared LMI is (near) infeasible.
+        raise InfeasibleError(_vertex_diagnosis(model, vertices, solver, lyap_margin)) from error
     stats = problem.solver_stats
     solve_time = stats.solve_time if stats is not None and stats.solve_time else wall
     report = build_report(
@@ -412,7 +389,113 @@ def solve(
         lyap_margin=lyap_margin,
         notes=model.notes,
     )
+    if vertices:
+        report["vertices"] = [verify_at_vertex(envelope, v, i, tol) for i, v in enumerate(vertices)]
     return envelope, report
+
+
+def _scaled_system(model: LinearModel, ds: np.ndarray, du: np.ndarray) -> tuple:
+    """``(A_hat, B_hat)`` of ``model`` in the scaled coordinates ``e = Ds e_hat, u = Du u_hat``."""
+    A = np.asarray(model.A, np.float64)
+    B = np.asarray(model.B, np.float64)
+    return A * ds[None, :] / ds[:, None], B * du[None, :] / ds[:, None]
+
+
+def _scaled_rows(model: LinearModel, ds: np.ndarray, du: np.ndarray) -> tuple:
+    """The state rows tightened by ``shrink`` and the action rows, scaled, each with rhs 1."""
+    state_rhs = np.asarray(model.state_rhs, np.float64)
+    action_rhs = np.asarray(model.action_rhs, np.float64)
+    state_a = np.asarray(model.state_rows, np.float64) * ds[None, :]
+    action_b = np.asarray(model.action_rows, np.float64) * du[None, :]
+    return state_a / (model.shrink * state_rhs[:, None]), action_b / action_rhs[:, None]
+
+
+def _run_solver(problem, used: str, task: str, verbose: bool, opts: dict) -> float:
+    """Solve ``problem`` with ``used``; the wall time in seconds, or a ``SolveError``."""
+    import cvxpy as cp
+
+    t0 = _time.perf_counter()
+    try:
+        problem.solve(solver=used, verbose=verbose, **opts)
+    except cp.error.SolverError as exc:
+        raise SolveError(
+            f"{used} failed on {task!r} ({exc}); the LMI may be numerically infeasible "
+            "(decay_rate too large for the action limits, bound rows far looser than the "
+            "envelope) or badly scaled (pass state_scale/action_scale)"
+        ) from exc
+    return _time.perf_counter() - t0
+
+
+def _envelope_from(model: LinearModel, Q_value, R_value, ds, du) -> Envelope:
+    """The :class:`Envelope` of the scaled solution ``(Q_hat, R_hat)``, in model units."""
+    Q_hat = 0.5 * (Q_value + Q_value.T)
+    P_hat = symmetric_inverse(Q_hat)
+    K_hat = R_value @ P_hat
+    P = P_hat / ds[:, None] / ds[None, :]
+    state_rhs = np.asarray(model.state_rhs, np.float64)
+    return Envelope(
+        task=model.name,
+        P=0.5 * (P + P.T),
+        K=du[:, None] * K_hat / ds[None, :],
+        s_star=np.asarray(model.s_star, np.float64),
+        a_star=np.asarray(model.a_star, np.float64),
+        state_rows=np.asarray(model.state_rows, np.float64),
+        state_rhs=state_rhs,
+        action_rows=np.asarray(model.action_rows, np.float64),
+        action_rhs=np.asarray(model.action_rhs, np.float64),
+        dt=float(model.dt),
+        time=model.time,
+        shrink=float(model.shrink),
+        decay_rate=float(model.decay_rate),
+        safety_rows_count=int(
+            model.safety_rows_count if model.safety_rows_count is not None else len(state_rhs)
+        ),
+        state_names=tuple(model.state_names),
+        action_names=tuple(model.action_names),
+        A=np.asarray(model.A, np.float64),
+        B=np.asarray(model.B, np.float64),
+    )
+
+
+def check_vertex(nominal: LinearModel, vertex: LinearModel, index: int) -> None:
+    """A vertex must be the nominal task with other (A, B) of the same shapes: same rows,
+    equilibrium, time base and control period. One-line ``ModelError`` naming what differs."""
+    check_model(vertex)
+    for name in ("A", "B", "state_rows", "state_rhs", "action_rows", "action_rhs", "s_star"):
+        theirs, ours = np.asarray(getattr(vertex, name)), np.asarray(getattr(nominal, name))
+        if theirs.shape != ours.shape:
+            raise ModelError(f"vertex {index}: {name} has shape {theirs.shape}, not {ours.shape}")
+        if name not in ("A", "B") and not np.array_equal(theirs, ours):
+            raise ModelError(f"vertex {index}: {name} differs from the nominal model's")
+    if (vertex.time, vertex.dt) != (nominal.time, nominal.dt):
+        raise ModelError(f"vertex {index}: time base {vertex.time}/{vertex.dt} differs")
+
+
+def verify_at_vertex(envelope: Envelope, vertex: LinearModel, index: int, tol: float) -> dict:
+    """:func:`lmi.verify.verify` of ``envelope`` under the vertex's ``(A, B)``: its margins,
+    with the vertex's notes (its parameters), or a ``VerificationError`` naming the vertex."""
+    try:
+        margins = verify(envelope, vertex, tol=tol)
+    except VerificationError as exc:
+        raise VerificationError(f"vertex {index} ({vertex.notes or 'no notes'}): {exc}") from exc
+    return {"vertex": index, "notes": vertex.notes, "lyapunov_rate": margins["lyapunov_rate"]}
+
+
+def _vertex_diagnosis(nominal, vertices, solver: str, lyap_margin: float) -> str:
+    """Why a robust LMI is infeasible: the vertices that have no envelope even alone, or that
+    each has one but no (P, K) serves them all."""
+    alone = []
+    for index, vertex in enumerate(vertices):
+        try:
+            solve(vertex, solver=solver, lyap_margin=lyap_margin)
+        except (InfeasibleError, VerificationError):
+            alone.append(f"{index} ({vertex.notes or 'no notes'})")
+    if alone:
+        return f"no robust envelope for {nominal.name!r}: vertex {', '.join(alone)} has none alone"
+    return (
+        f"no robust envelope for {nominal.name!r}: each of the {len(vertices)} vertices has an "
+        "envelope alone, but no one (P, K) serves them all; narrow the range"
+    )
 
 
 def _orient(vecs: np.ndarray) -> np.ndarray:

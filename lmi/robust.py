@@ -1,0 +1,59 @@
+"""Uncertain linear models: the family of a task's model over a box of parameter values, for a
+robust (polytopic) envelope, ``lmi.solve(nominal, vertices=vertex_models(...))``.
+
+A model whose ``A`` and ``B`` depend on physical parameters (masses, frictions, patient
+constants) is linearised at every corner of the declared ranges. An envelope that satisfies the
+decrease condition at every corner satisfies it on the whole box when ``(A, B)`` depends affinely
+on the parameters (the condition is convex in ``(A, B)``); where it does not, add interior
+samples (``samples``) and check the result on a dense random sample (``sample_models``).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import itertools
+from collections.abc import Callable, Mapping
+
+import numpy as np
+
+from lmi.model import LinearModel
+
+Linearise = Callable[..., tuple[np.ndarray, np.ndarray]]
+
+
+def vertex_models(
+    nominal: LinearModel, linearise: Linearise, ranges: Mapping[str, tuple[float, float]]
+) -> list[LinearModel]:
+    """``nominal`` with ``(A, B) = linearise(**corner)`` at each of the ``2^k`` corners of the
+    ``k`` parameter ranges (``{name: (low, high)}``); each vertex's ``notes`` names its values.
+    A range with ``low > high`` or a non-finite end is a ``ValueError`` naming it."""
+    for name, (low, high) in ranges.items():
+        if not (np.isfinite(low) and np.isfinite(high) and low <= high):
+            raise ValueError(f"range of {name!r} is ({low}, {high}); expected finite low <= high")
+    names = list(ranges)
+    corners = itertools.product(*(ranges[name] for name in names))
+    return [model_at(nominal, linearise, dict(zip(names, c, strict=True))) for c in corners]
+
+
+def sample_models(
+    nominal: LinearModel,
+    linearise: Linearise,
+    ranges: Mapping[str, tuple[float, float]],
+    count: int,
+    seed: int = 0,
+) -> list[LinearModel]:
+    """``count`` models at parameter values drawn uniformly from the box (for checking)."""
+    rng = np.random.default_rng(seed)
+    draws = [
+        {n: float(rng.uniform(lo, hi)) for n, (lo, hi) in ranges.items()} for _ in range(count)
+    ]
+    return [model_at(nominal, linearise, values) for values in draws]
+
+
+def model_at(
+    nominal: LinearModel, linearise: Linearise, values: Mapping[str, float]
+) -> LinearModel:
+    """``nominal`` with the ``(A, B)`` of ``linearise(**values)``; notes name the values."""
+    A, B = linearise(**values)
+    notes = ", ".join(f"{name}={value:g}" for name, value in values.items())
+    return dataclasses.replace(nominal, A=np.asarray(A, float), B=np.asarray(B, float), notes=notes)
