@@ -27,11 +27,22 @@ def _parser() -> argparse.ArgumentParser:
     s.add_argument("task")
     s.add_argument("--solver", default="CLARABEL", choices=["CLARABEL", "SCS"])
     s.add_argument("--out", default=None, help="output directory (default: lmi/envelopes/)")
+    s.add_argument(
+        "--robust",
+        action="store_true",
+        help="one envelope for every model of the task's declared parameter range (UNCERTAIN "
+        "in lmi/models/<task>.py), saved as <task>-robust beside the nominal one",
+    )
     v = sub.add_parser(
         "verify", help="re-check a saved artifact against the current model (exit 1 on failure)"
     )
     v.add_argument("task")
     v.add_argument("--dir", default=None, help="artifact directory (default: lmi/envelopes/)")
+    v.add_argument(
+        "--robust",
+        action="store_true",
+        help="check <task>-robust at the nominal model, every vertex and 200 random draws",
+    )
     sh = sub.add_parser("show", help="pretty-print a task's JSON solve report")
     sh.add_argument("task")
     sh.add_argument("--dir", default=None, help="artifact directory (default: lmi/envelopes/)")
@@ -51,10 +62,11 @@ def _print_margins(margins: dict) -> None:
     )
 
 
-def _solve(task: str, solver: str, out: str | None) -> int:
+def _solve(task: str, solver: str, out: str | None, robust: bool = False) -> int:
+    from lmi.robust import solve_robust
     from lmi.solve import solve
 
-    env, report = solve(load_model(task), solver=solver)
+    env, report = solve_robust(task, solver) if robust else solve(load_model(task), solver=solver)
     path = save_envelope(env, report, out)
     print(f"{task}: {report['status']} ({report['solver']}, {report['solve_time_s'] * 1e3:.1f} ms)")
     print("verification:")
@@ -66,7 +78,17 @@ def _solve(task: str, solver: str, out: str | None) -> int:
     return 0
 
 
-def _verify(task: str, directory: str | None) -> int:
+def _verify(task: str, directory: str | None, robust: bool = False) -> int:
+    if robust:
+        from lmi.robust import ROBUST_SUFFIX, verify_robust
+
+        env = load_envelope(task + ROBUST_SUFFIX, directory, check_digest=False)
+        summary = verify_robust(env, task)
+        print(
+            f"{task}{ROBUST_SUFFIX}: verified at {summary['models']} models of the range "
+            f"(worst Lyapunov rate {summary['worst_lyapunov_rate']:.6g})"
+        )
+        return 0
     env = load_envelope(task, directory, check_digest=False)
     model = load_model(task)
     check_matches(env, model)
@@ -92,9 +114,9 @@ def main(argv: list[str] | None = None) -> int:
 
     try:
         if args.cmd == "solve":
-            return _solve(args.task, args.solver, args.out)
+            return _solve(args.task, args.solver, args.out, args.robust)
         if args.cmd == "verify":
-            return _verify(args.task, args.dir)
+            return _verify(args.task, args.dir, args.robust)
         print(json.dumps(load_report(args.task, args.dir), indent=2))
         return 0
     except (EnvelopeError, VerificationError, SolveError, ValueError) as exc:

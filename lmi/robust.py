@@ -13,6 +13,7 @@ from __future__ import annotations
 import dataclasses
 import itertools
 from collections.abc import Callable, Mapping
+from typing import Any
 
 import numpy as np
 
@@ -57,3 +58,61 @@ def model_at(
     A, B = linearise(**values)
     notes = ", ".join(f"{name}={value:g}" for name, value in values.items())
     return dataclasses.replace(nominal, A=np.asarray(A, float), B=np.asarray(B, float), notes=notes)
+
+
+ROBUST_SUFFIX = "-robust"
+
+
+def uncertainty(task: str) -> tuple[Linearise, dict[str, tuple[float, float]]]:
+    """A shipped task's parameterised linearisation and declared ranges (``UNCERTAIN`` in
+    ``lmi/models/<task>.py``); a task that declares none is a ``ValueError`` saying so."""
+    import importlib
+
+    module = importlib.import_module(f"lmi.models.{task}")
+    ranges = getattr(module, "UNCERTAIN", None)
+    if not ranges:
+        raise ValueError(
+            f"task {task!r} declares no uncertain parameters (UNCERTAIN in lmi/models/{task}.py)"
+        )
+    return module.linearisation, dict(ranges)
+
+
+def solve_robust(task: str, solver: str = "CLARABEL") -> tuple[Any, dict]:
+    """The robust envelope of a shipped task over its declared range, named
+    ``<task>-robust`` (its artifact lies beside the nominal one); the report lists the range."""
+    from lmi.models import load_model
+    from lmi.solve import solve
+
+    nominal = load_model(task)
+    linearise, ranges = uncertainty(task)
+    envelope, report = solve(
+        nominal, solver=solver, vertices=vertex_models(nominal, linearise, ranges)
+    )
+    report = {
+        **report,
+        "task": task + ROBUST_SUFFIX,
+        "uncertain": {k: list(v) for k, v in ranges.items()},
+    }
+    return dataclasses.replace(envelope, task=task + ROBUST_SUFFIX), report
+
+
+def verify_robust(envelope: Any, task: str, samples: int = 200, seed: int = 0) -> dict:
+    """Check a robust envelope at the nominal model, every vertex of the declared range and
+    ``samples`` random draws from it; the worst Lyapunov rate, or a ``VerificationError``
+    naming the model that breaks it."""
+    from lmi.models import load_model
+    from lmi.verify import VerificationError, verify
+
+    nominal = load_model(task)
+    linearise, ranges = uncertainty(task)
+    family = [nominal, *vertex_models(nominal, linearise, ranges)]
+    family += sample_models(nominal, linearise, ranges, samples, seed)
+    worst = -np.inf
+    for model in family:
+        try:
+            worst = max(worst, verify(envelope, model)["lyapunov_rate"])
+        except VerificationError as exc:
+            raise VerificationError(
+                f"{task} at {model.notes or 'the nominal model'}: {exc}"
+            ) from exc
+    return {"models": len(family), "worst_lyapunov_rate": float(worst)}

@@ -103,3 +103,91 @@ def test_a_vertex_of_another_task_shape_is_a_one_line_error():
     other = dataclasses.replace(nominal, state_rhs=np.array([2.0, 1.0, 2.0, 2.0]))
     with pytest.raises(ModelError, match="vertex 0: state_rhs differs from the nominal model's"):
         solve(nominal, vertices=[other])
+
+
+def test_the_cartpole_linearisation_with_friction_is_the_plants_jacobian():
+    import jax
+    import jax.numpy as jnp
+
+    from envs_mjx.cartpole import CartPoleParams, dynamics
+
+    values = dict(cart_mass=1.1, pole_mass=0.2, cart_friction=18.0, pole_friction=0.0031)
+    plant = CartPoleParams(**values)
+    A = jax.jacfwd(lambda s: dynamics(plant, s, jnp.zeros(1)))(jnp.zeros(4))
+    B = jax.jacfwd(lambda a: dynamics(plant, jnp.zeros(4), a))(jnp.zeros(1))
+    A_model, B_model = cartpole_model.linearisation(**values)
+    np.testing.assert_allclose(np.asarray(A), A_model, atol=1e-5)
+    np.testing.assert_allclose(np.asarray(B), B_model, atol=1e-6)
+    assert np.array_equal(cartpole_model.linearisation()[0], cartpole_model.model().A)
+
+
+def test_the_safe_controller_keeps_every_plant_of_the_range_safe_from_the_robust_envelope():
+    """The certificate on the nonlinear plant: a = clip(K e) from 64 starts on the boundary of
+    the robust envelope, 500 steps, on the 16 corners of the declared range and 16 random draws
+    (masses and frictions, envs_mjx's vmappable params): no violation."""
+    import itertools
+
+    import jax
+    import jax.numpy as jnp
+
+    import envs_mjx
+    from envs_mjx.common import first_state
+
+    nominal = cartpole_model.model()
+    vertices = vertex_models(nominal, cartpole_model.linearisation, cartpole_model.UNCERTAIN)
+    robust, report = solve(nominal, vertices=vertices)
+    assert len(report["vertices"]) == 16
+    rng = np.random.default_rng(0)
+    ranges = cartpole_model.UNCERTAIN
+    plants = [dict(zip(ranges, c, strict=True)) for c in itertools.product(*ranges.values())]
+    plants += [{k: rng.uniform(*r) for k, r in ranges.items()} for _ in range(16)]
+    env = envs_mjx.make("cartpole")
+    params = jax.tree.map(
+        lambda *x: jnp.stack(x),
+        *[env.params.replace(**{k: jnp.float32(v) for k, v in p.items()}) for p in plants],
+    )
+    directions = rng.normal(size=(64, 4))
+    directions /= np.linalg.norm(directions, axis=1, keepdims=True)
+    starts = jnp.asarray(directions @ np.linalg.cholesky(robust.Q).T, jnp.float32)  # e'Pe = 1
+    gain = jnp.asarray(robust.K, jnp.float32)
+
+    def episode(plant, e0):
+        obs, e = env.observe(plant, e0, e0)
+
+        def body(state, _):
+            action = jnp.clip(gain @ state.safety_state, -plant.force_limit, plant.force_limit)
+            after = env.step(state, action, plant)
+            return after, after.violation
+
+        _, violated = jax.lax.scan(body, first_state(e0, obs, e), None, length=500)
+        return jnp.max(violated)
+
+    per_plant = jax.jit(jax.vmap(lambda p: jax.vmap(lambda e: episode(p, e))(starts)))(params)
+    assert float(jnp.sum(per_plant)) == 0.0
+
+
+def test_the_cli_solves_and_verifies_a_robust_artifact_beside_the_nominal_one(tmp_path, capsys):
+    from lmi.__main__ import main
+
+    assert main(["solve", "cartpole", "--robust", "--out", str(tmp_path)]) == 0
+    assert sorted(p.name for p in tmp_path.iterdir()) == [
+        "cartpole-robust.json",
+        "cartpole-robust.npz",
+    ]
+    assert main(["verify", "cartpole", "--robust", "--dir", str(tmp_path)]) == 0
+    assert "cartpole-robust: verified at 217 models of the range" in capsys.readouterr().out
+    assert main(["solve", "glucose", "--robust", "--out", str(tmp_path)]) == 1
+    assert "task 'glucose' declares no uncertain parameters" in capsys.readouterr().err
+
+
+def test_the_committed_robust_artifact_is_the_verified_one_and_holds_over_the_range():
+    from lmi.envelope import load_envelope, load_report
+    from lmi.robust import verify_robust
+
+    robust = load_envelope("cartpole-robust")  # digest-checked against its solve report
+    assert load_report("cartpole-robust")["uncertain"] == {
+        k: list(v) for k, v in cartpole_model.UNCERTAIN.items()
+    }
+    assert verify_robust(robust, "cartpole", samples=50)["worst_lyapunov_rate"] < 0
+    with pytest.raises(VerificationError, match="cartpole at cart_mass="):
+        verify_robust(load_envelope("cartpole"), "cartpole", samples=0)

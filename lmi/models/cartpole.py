@@ -39,13 +39,29 @@ THETA_DOT_LIMIT = 16.0  # rad/s
 SHRINK = 0.5
 
 
+# The range a robust envelope is certified over (lmi.robust): masses +-25 % about the model's,
+# and the viscous frictions from none to the values in the same authors' hardware code
+# (cart 18 N s/m, pole 0.0031 N m s), which the envs_mjx task exposes as parameters.
+UNCERTAIN = {
+    "cart_mass": (0.7, 1.2),
+    "pole_mass": (0.17, 0.29),
+    "cart_friction": (0.0, 18.0),
+    "pole_friction": (0.0, 0.0031),
+}
+
+
 def linearisation(
     cart_mass: float = CART_MASS,
     pole_mass: float = POLE_MASS,
     half_length: float = HALF_LENGTH,
     gravity: float = GRAVITY,
+    cart_friction: float = 0.0,
+    pole_friction: float = 0.0,
 ) -> tuple[np.ndarray, np.ndarray]:
-    """``(A (4, 4), B (4, 1))`` of the cart-pole about upright."""
+    """``(A (4, 4), B (4, 1))`` of the cart-pole about upright, with the viscous frictions of
+    ``envs_mjx.cartpole.dynamics`` (cart ``fc``, N s/m; pole ``fp``, N m s; 0 in the nominal
+    model). With ``d = 4/3 M - mp``: ``x_ddot`` gains ``-4 fc / (3 d) x_dot + fp / (l d)
+    theta_dot`` and ``theta_ddot`` gains ``fc / (l d) x_dot - M fp / (mp l^2 d) theta_dot``."""
     total = cart_mass + pole_mass
     d = 4.0 / 3.0 * total - pole_mass
     A = np.zeros((4, 4))
@@ -53,6 +69,10 @@ def linearisation(
     A[2, 3] = 1.0
     A[1, 2] = -pole_mass * gravity / d
     A[3, 2] = gravity * total / (half_length * d)
+    A[1, 1] = -4.0 * cart_friction / (3.0 * d)
+    A[1, 3] = pole_friction / (half_length * d)
+    A[3, 1] = cart_friction / (half_length * d)
+    A[3, 3] = -total * pole_friction / (pole_mass * half_length**2 * d)
     B = np.array([[0.0], [4.0 / (3.0 * d)], [0.0], [-1.0 / (half_length * d)]])
     return A, B
 
