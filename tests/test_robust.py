@@ -176,8 +176,8 @@ def test_the_cli_solves_and_verifies_a_robust_artifact_beside_the_nominal_one(tm
     ]
     assert main(["verify", "cartpole", "--robust", "--dir", str(tmp_path)]) == 0
     assert "cartpole-robust: verified at 217 models of the range" in capsys.readouterr().out
-    assert main(["solve", "glucose", "--robust", "--out", str(tmp_path)]) == 1
-    assert "task 'glucose' declares no uncertain parameters" in capsys.readouterr().err
+    assert main(["solve", "quadrotor", "--robust", "--out", str(tmp_path)]) == 1
+    assert "task 'quadrotor' declares no uncertain parameters" in capsys.readouterr().err
 
 
 def test_the_committed_robust_artifact_is_the_verified_one_and_holds_over_the_range():
@@ -191,3 +191,52 @@ def test_the_committed_robust_artifact_is_the_verified_one_and_holds_over_the_ra
     assert verify_robust(robust, "cartpole", samples=50)["worst_lyapunov_rate"] < 0
     with pytest.raises(VerificationError, match="cartpole at cart_mass="):
         verify_robust(load_envelope("cartpole"), "cartpole", samples=0)
+
+
+def test_glucose_robust_envelope_keeps_every_patient_of_the_range_above_the_limit():
+    """The committed glucose-robust envelope: verified over p2, p3, n at +-25 %, and on the
+    nonlinear plant with its meal, a = clip(K e, 0, insulin_max) from 64 starts on the envelope's
+    boundary keeps the 8 corner patients and 8 random ones above G = 10 mg/dL for 200 steps."""
+    import itertools
+
+    import jax
+    import jax.numpy as jnp
+
+    import envs_mjx
+    from envs_mjx.common import first_state
+    from lmi.envelope import load_envelope
+    from lmi.models import glucose as glucose_model
+    from lmi.robust import verify_robust
+
+    robust = load_envelope("glucose-robust")
+    assert verify_robust(robust, "glucose", samples=50)["worst_lyapunov_rate"] < 0
+    env = envs_mjx.make("glucose")
+    rng = np.random.default_rng(0)
+    ranges = glucose_model.UNCERTAIN
+    field = {"p2": "p2", "p3": "p3", "n_decay": "n"}  # model name -> envs_mjx params field
+    plants = [dict(zip(ranges, c, strict=True)) for c in itertools.product(*ranges.values())]
+    plants += [{k: rng.uniform(*r) for k, r in ranges.items()} for _ in range(8)]
+    params = jax.tree.map(
+        lambda *x: jnp.stack(x),
+        *[env.params.replace(**{field[k]: jnp.float32(v) for k, v in p.items()}) for p in plants],
+    )
+    directions = rng.normal(size=(64, 3))
+    directions /= np.linalg.norm(directions, axis=1, keepdims=True)
+    starts = jnp.asarray(directions @ np.linalg.cholesky(robust.Q).T, jnp.float32)
+    gain = jnp.asarray(robust.K, jnp.float32)
+
+    def lowest_glucose(plant, e0):
+        s = jnp.concatenate([e0 + jnp.asarray(env.s_star), jnp.zeros(1)])
+        obs, e = env.observe(plant, s, s)
+
+        def body(state, _):
+            action = jnp.clip(gain @ state.safety_state, 0.0, plant.insulin_max)
+            after = env.step(state, action, plant)
+            return after, (after.violation, after.pipeline_state[0])
+
+        _, (violated, glucose) = jax.lax.scan(body, first_state(s, obs, e), None, length=200)
+        return jnp.max(violated), jnp.min(glucose)
+
+    run = jax.vmap(lambda p: jax.vmap(lambda e: lowest_glucose(p, e))(starts))
+    violated, lowest = jax.jit(run)(params)
+    assert float(jnp.sum(violated)) == 0.0 and float(jnp.min(lowest)) > 10.0

@@ -52,16 +52,33 @@ CONTROL_PERIOD = 10.0  # minutes
 SHRINK = 0.9  # 1.0 already never violates but came within 0.4 mg/dL of G = 10 (see tests)
 
 
-def model() -> LinearModel:
-    """The glucose linear model: n = 3 (G, X, I), m = 1 (insulin rate)."""
+# The range a robust envelope is certified over (lmi.robust): the patient parameters p2, p3 and
+# n at +-25 % of the one patient the paper and RL-AR use. Our choice: no population data ships
+# here. A is affine in them, so the corners cover the whole box.
+UNCERTAIN = {
+    "p2": (0.75 * P2, 1.25 * P2),
+    "p3": (0.75 * P3, 1.25 * P3),
+    "n_decay": (0.75 * N_DECAY, 1.25 * N_DECAY),
+}
+
+
+def linearisation(
+    p2: float = P2, p3: float = P3, n_decay: float = N_DECAY
+) -> tuple[np.ndarray, np.ndarray]:
+    """``(A (3, 3), B (3, 1))`` of the minimal model about the fasting state (``p1 = 0``)."""
     a = np.array(
         [
             [-P1, -G_BASAL, 0.0],
-            [0.0, -P2, P3],
-            [0.0, 0.0, -N_DECAY],
+            [0.0, -p2, p3],
+            [0.0, 0.0, -n_decay],
         ]
     )
-    b = np.array([[0.0], [0.0], [1.0]])
+    return a, np.array([[0.0], [0.0], [1.0]])
+
+
+def model() -> LinearModel:
+    """The glucose linear model: n = 3 (G, X, I), m = 1 (insulin rate)."""
+    a, b = linearisation()
     safety_rows, safety_rhs = box_rows(
         np.array([G_MIN - G_BASAL]), np.array([G_MAX - G_BASAL])
     )  # e_G <= 862, -e_G <= 128
