@@ -56,6 +56,9 @@ class TrainConfig:
     t_max: float = 25.0
     min_keep: float = 1e-3  # floor on 1 - lam in the blended log-density
     env_overrides: tuple[tuple[str, Any], ...] = ()  # extra envs_mjx.make overrides
+    # Use the task's robust envelope (lmi/envelopes/<task>-robust: one (P, K) for every model of
+    # the range the task declares, docs/envelopes.md) instead of the nominal one.
+    robust_envelope: bool = False
     # Method hyperparameters (docs/methods.md); each is read only by the methods named.
     lyapunov_weight: float = 1.0  # lyapunov: r' = r + w (V(e) - V(e')), V(e) = e'Pe
     lam_init: float = 0.99  # adalam*: the weight on a_safe at the start of training

@@ -12,6 +12,7 @@ methods need the envelope ``lmi.solve`` finds for the user's linear model.
 from __future__ import annotations
 
 import dataclasses
+import functools
 from collections.abc import Callable, Mapping
 from typing import Any, NamedTuple
 
@@ -40,12 +41,15 @@ class TaskSpec:
       envelope: () -> the verified ``lmi.Envelope`` of the task's linear model (``lmi.solve``
         or ``lmi.load_envelope``); ``None`` when the task has none (model-free methods only).
       defaults: TrainConfig fields this task changes (the paper's Table 2 for shipped tasks).
+      robust_envelope: () -> the envelope certified over the task's uncertain range (used when
+        ``config.robust_envelope``); ``None`` when the task has none.
     """
 
     name: str
     make_env: Callable[[TrainConfig], Any]
     envelope: Callable[[], Any] | None = None
     defaults: Mapping[str, Any] = dataclasses.field(default_factory=dict)
+    robust_envelope: Callable[[], Any] | None = None
 
 
 _TASKS: dict[str, TaskSpec] = {}
@@ -90,6 +94,8 @@ def build_task(config: TrainConfig, needs_envelope: bool = False) -> Task:
     ``model_free_constants``; ``needs_envelope`` makes that an error naming the method."""
     spec = get_task(config.task)
     env = spec.make_env(config)
+    if config.robust_envelope:
+        return Task(env, frozen_constants(env, config, robust_envelope_of(spec)))
     if spec.envelope is None:
         if needs_envelope:
             raise ValueError(
@@ -98,8 +104,14 @@ def build_task(config: TrainConfig, needs_envelope: bool = False) -> Task:
                 "(lmi.solve of its linear model: docs/adding-a-task.md)"
             )
         return Task(env, model_free_constants(env, config))
-    constants = make_constants(
-        spec.envelope(),
+    return Task(env, frozen_constants(env, config, spec.envelope()))
+
+
+def frozen_constants(env: Any, config: TrainConfig, envelope: Any) -> SafetyConstants:
+    """``envelope`` and the env's action limits as jit constants, with the run's ERA
+    temperature range, density floor and CBF gain."""
+    return make_constants(
+        envelope,
         env.action_low,
         env.action_high,
         config.t_min,
@@ -107,7 +119,16 @@ def build_task(config: TrainConfig, needs_envelope: bool = False) -> Task:
         config.min_keep,
         config.cbf_k,
     )
-    return Task(env, constants)
+
+
+def robust_envelope_of(spec: TaskSpec) -> Any:
+    """The task's robust envelope, or a ``ValueError`` saying it has none."""
+    if spec.robust_envelope is None:
+        raise ValueError(
+            f"task {spec.name!r} has no robust envelope (robust_envelope=True); a shipped task "
+            "gets one from `python -m lmi solve TASK --robust` (docs/envelopes.md)"
+        )
+    return spec.robust_envelope()
 
 
 def model_free_constants(env: Any, config: TrainConfig) -> SafetyConstants:
@@ -139,12 +160,13 @@ def shipped_task(name: str, defaults: Mapping[str, Any]) -> TaskSpec:
             name, episode_length=config.episode_length, **dict(config.env_overrides)
         )
 
-    def envelope() -> Any:
+    def envelope(suffix: str = "") -> Any:
         from lmi.envelope import load_envelope
 
-        return load_envelope(name)
+        return load_envelope(name + suffix)
 
-    return TaskSpec(name, build_env, envelope, dict(defaults))
+    robust = functools.partial(envelope, "-robust")
+    return TaskSpec(name, build_env, envelope, dict(defaults), robust_envelope=robust)
 
 
 # Table 2 of the paper (replay size, entropy coefficient, steps, episode length), plus our

@@ -208,8 +208,9 @@ def save_envelope(env: Envelope, report: dict, directory: str | os.PathLike | No
 
 
 def _missing(task: str, path: Path) -> EnvelopeMissingError:
+    command = f"{task[: -len('-robust')]} --robust" if task.endswith("-robust") else task
     return EnvelopeMissingError(
-        f"no safety envelope for task {task!r} at {path}; run `python -m lmi solve {task}`"
+        f"no safety envelope for task {task!r} at {path}; run `python -m lmi solve {command}`"
     )
 
 

@@ -240,3 +240,16 @@ def test_glucose_robust_envelope_keeps_every_patient_of_the_range_above_the_limi
     run = jax.vmap(lambda p: jax.vmap(lambda e: lowest_glucose(p, e))(starts))
     violated, lowest = jax.jit(run)(params)
     assert float(jnp.sum(violated)) == 0.0 and float(jnp.min(lowest)) > 10.0
+
+
+def test_a_run_can_freeze_the_robust_envelope_in_instead_of_the_nominal_one():
+    from autosafe_jax.config import paper_config
+    from autosafe_jax.tasks import build_task
+    from lmi.envelope import load_envelope
+
+    nominal = build_task(paper_config("cartpole", "autosafe")).constants
+    robust = build_task(paper_config("cartpole", "autosafe", robust_envelope=True)).constants
+    np.testing.assert_allclose(np.asarray(robust.P), load_envelope("cartpole-robust").P, rtol=1e-6)
+    assert not np.allclose(np.asarray(robust.P), np.asarray(nominal.P))
+    with pytest.raises(FileNotFoundError, match="run `python -m lmi solve quadrotor --robust`"):
+        build_task(paper_config("quadrotor", "autosafe", robust_envelope=True))
