@@ -75,11 +75,15 @@ class LoadedPolicy:
     """A trained policy bound to its weights: ``policy(obs, safety_state, key, deterministic)``.
 
     Attributes: ``config`` (TrainConfig), ``env`` (the task, for rollouts), ``params`` (the
-    actor's weights), ``fn`` (the unbound pure policy).
+    actor's weights), ``fn`` (the unbound pure policy), ``method_state`` (the checkpointed
+    state of a stateful method, AdaLam's learned lam; ``None`` for the others).
     """
 
-    def __init__(self, fn: PolicyFn, params: Any, config: TrainConfig, env: Any) -> None:
+    def __init__(
+        self, fn: PolicyFn, params: Any, config: TrainConfig, env: Any, method_state: Any = None
+    ) -> None:
         self.fn, self.params, self.config, self.env = fn, params, config, env
+        self.method_state = method_state
         self._jitted = jax.jit(fn, static_argnums=4)
 
     def __call__(
@@ -160,4 +164,4 @@ def load_policy(run_dir: str | Path, seed_index: int = 0) -> LoadedPolicy:
     if "method_state" in items:
         method_state = jax.tree.map(lambda x: x[seed_index], restored["method_state"])
     fn, env, _ = make_policy(config, method_state)
-    return LoadedPolicy(fn, params, config, env)
+    return LoadedPolicy(fn, params, config, env, method_state)
