@@ -46,8 +46,8 @@ def ellipse_points(q2: np.ndarray, num: int = 200) -> np.ndarray:
     return circle @ np.linalg.cholesky(q2).T
 
 
-def main(argv: list[str] | None = None) -> Path:
-    """Parse the command line, run the episode, save the figure; returns the PNG path."""
+def parse_args(argv: list[str] | None) -> argparse.Namespace:
+    """The command line: the task, the PNG path and the reset seed."""
     parser = argparse.ArgumentParser(
         prog="python -m envs_mjx.show",
         description=(
@@ -59,43 +59,30 @@ def main(argv: list[str] | None = None) -> Path:
     parser.add_argument("task", choices=envs_mjx.names(), help="registered task name")
     parser.add_argument("--out", type=Path, default=None, help="PNG path (docs/images/TASK.png)")
     parser.add_argument("--seed", type=int, default=0, help="PRNG seed of env.reset")
-    args = parser.parse_args(argv)
+    return parser.parse_args(argv)
 
-    import matplotlib
 
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    from lmi.envelope import load_envelope
-
-    env = envs_mjx.make(args.task)
-    envelope = load_envelope(args.task)
-    first, states = jax.jit(lambda k: safe_rollout(env, envelope.K, k))(jax.random.key(args.seed))
+def safe_episode(env, envelope, seed: int) -> tuple[np.ndarray, np.ndarray, int]:
+    """One safe-controller episode: e (steps + 1, n) float64 up to its end, the per-step
+    violation flags (episode_length,) and the number of steps taken."""
+    first, states = jax.jit(lambda k: safe_rollout(env, envelope.K, k))(jax.random.key(seed))
     e = np.concatenate([np.asarray(first.safety_state)[None], np.asarray(states.safety_state)])
     violation = np.asarray(states.violation)
     stop = int(np.argmax(violation > 0.5)) + 1 if violation.max() > 0.5 else len(violation)
-    e = e[: stop + 1].astype(np.float64)
-    dt = float(envelope.dt)
-    unit = getattr(env, "time_unit", "s")
-    time = np.arange(e.shape[0]) * dt
-    s = e + envelope.s_star
-    names = envelope.state_names
-    units = getattr(env, "state_units", ("",) * envelope.n)
-    q = envelope.Q
-    half = np.sqrt(np.diag(q))
-    k = envelope.safety_rows_count
-    limits = single_coordinate_limits(
-        envelope.state_rows[:k], envelope.state_rhs[:k], envelope.s_star
-    )
+    return e[: stop + 1].astype(np.float64), violation, stop
 
-    n_panels = envelope.n + 2
-    cols = min(4, n_panels)
-    rows = math.ceil(n_panels / cols)
-    fig, axes = plt.subplots(rows, cols, figsize=(4.2 * cols, 3.2 * rows), squeeze=False)
-    axes = axes.ravel()
+
+def plot_coordinates(axes, env, envelope, e: np.ndarray, limits: dict) -> None:
+    """One panel per envelope coordinate: the trajectory, the envelope's extent, the limits."""
+    time = np.arange(e.shape[0]) * float(envelope.dt)
+    unit = getattr(env, "time_unit", "s")
+    units = getattr(env, "state_units", ("",) * envelope.n)
+    s = e + envelope.s_star
+    half = np.sqrt(np.diag(envelope.Q))
     for i in range(envelope.n):
         ax = axes[i]
-        label = f"{names[i]} [{units[i]}]" if units[i] else names[i]
+        name = envelope.state_names[i]
+        label = f"{name} [{units[i]}]" if units[i] else name
         ax.fill_between(
             time, envelope.s_star[i] - half[i], envelope.s_star[i] + half[i],
             color="tab:green", alpha=0.15, label="envelope extent",
@@ -107,18 +94,28 @@ def main(argv: list[str] | None = None) -> Path:
         ax.set_xlabel(f"time [{unit}]")
         if i == 0:
             ax.legend(fontsize=7, loc="best")
+
+
+def plot_risk(ax, env, envelope, e: np.ndarray) -> np.ndarray:
+    """The risk e'Pe along the episode against the boundary 1; returns the risk (steps + 1,)."""
     risk = envelope.risk(e)
-    ax = axes[envelope.n]
-    ax.plot(time, risk, color="tab:purple")
+    ax.plot(np.arange(e.shape[0]) * float(envelope.dt), risk, color="tab:purple")
     ax.axhline(1.0, color="k", ls="--", label="envelope boundary")
     ax.set_title("risk e' P e")
-    ax.set_xlabel(f"time [{unit}]")
+    ax.set_xlabel(f"time [{getattr(env, 'time_unit', 's')}]")
     ax.legend(fontsize=7)
+    return risk
 
-    ax = axes[envelope.n + 1]
+
+def plot_projection(ax, env, envelope, e: np.ndarray, limits: dict) -> None:
+    """The trajectory in the plane of two coordinates (constrained ones first) with the
+    envelope's projection and the safety limits."""
+    names = envelope.state_names
+    units = getattr(env, "state_units", ("",) * envelope.n)
+    s = e + envelope.s_star
     constrained = sorted(limits) or [0, 1]
     i, j = (constrained + [c for c in range(envelope.n) if c not in constrained])[:2]
-    ring = ellipse_points(q[np.ix_([i, j], [i, j])]) + envelope.s_star[[i, j]]
+    ring = ellipse_points(envelope.Q[np.ix_([i, j], [i, j])]) + envelope.s_star[[i, j]]
     ax.fill(ring[:, 0], ring[:, 1], color="tab:green", alpha=0.15, label="envelope projection")
     ax.plot(s[:, i], s[:, j], color="tab:blue", lw=1, label="trajectory")
     ax.plot(s[0, i], s[0, j], "o", color="tab:blue", ms=4, label="start")
@@ -130,6 +127,34 @@ def main(argv: list[str] | None = None) -> Path:
     ax.set_ylabel(f"{names[j]} [{units[j]}]" if units[j] else names[j])
     ax.set_title(f"{names[i]} vs {names[j]}")
     ax.legend(fontsize=7)
+
+
+def main(argv: list[str] | None = None) -> Path:
+    """Parse the command line, run the episode, save the figure; returns the PNG path."""
+    args = parse_args(argv)
+
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    from lmi.envelope import load_envelope
+
+    env = envs_mjx.make(args.task)
+    envelope = load_envelope(args.task)
+    e, violation, stop = safe_episode(env, envelope, args.seed)
+    k = envelope.safety_rows_count
+    limits = single_coordinate_limits(
+        envelope.state_rows[:k], envelope.state_rhs[:k], envelope.s_star
+    )
+    n_panels = envelope.n + 2
+    cols = min(4, n_panels)
+    rows = math.ceil(n_panels / cols)
+    fig, axes = plt.subplots(rows, cols, figsize=(4.2 * cols, 3.2 * rows), squeeze=False)
+    axes = axes.ravel()
+    plot_coordinates(axes, env, envelope, e, limits)
+    risk = plot_risk(axes[envelope.n], env, envelope, e)
+    plot_projection(axes[envelope.n + 1], env, envelope, e, limits)
     for ax in axes[n_panels:]:
         ax.axis("off")
     status = "violation" if violation.max() > 0.5 else "no violation"

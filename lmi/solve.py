@@ -361,13 +361,9 @@ def solve(
     opts.update(solver_options or {})
     wall = _run_solver(problem, used, model.name, verbose, opts)
     status = problem.status
+    diagnose = lambda: _vertex_diagnosis(model, vertices, solver, lyap_margin)  # noqa: E731
     if Qv.value is None or Rv.value is None:
-        error = _status_error(status, model.name) or SolveError(
-            f"{used} returned status {status!r} but no solution"
-        )
-        if vertices and isinstance(error, InfeasibleError):
-            error = InfeasibleError(_vertex_diagnosis(model, vertices, solver, lyap_margin))
-        raise error
+        raise _no_solution_error(status, model.name, used, vertices, diagnose)
     envelope = _envelope_from(model, Qv.value, Rv.value, ds, du)
     try:
         margins = accept_solution(status, envelope, model, tol)
@@ -375,7 +371,7 @@ def solve(
         if not vertices:
             raise
         # An inaccurate answer that fails the check: the shared LMI is (near) infeasible.
-        raise InfeasibleError(_vertex_diagnosis(model, vertices, solver, lyap_margin)) from error
+        raise InfeasibleError(diagnose()) from error
     stats = problem.solver_stats
     solve_time = stats.solve_time if stats is not None and stats.solve_time else wall
     report = build_report(
@@ -392,6 +388,17 @@ def solve(
     if vertices:
         report["vertices"] = [verify_at_vertex(envelope, v, i, tol) for i, v in enumerate(vertices)]
     return envelope, report
+
+
+def _no_solution_error(status, task: str, used: str, vertices, diagnose) -> SolveError:
+    """The error for a solve that returned no (Q, R): the status's, with the vertices' diagnosis
+    (``diagnose()``) for an infeasible robust LMI."""
+    error = _status_error(status, task) or SolveError(
+        f"{used} returned status {status!r} but no solution"
+    )
+    if vertices and isinstance(error, InfeasibleError):
+        return InfeasibleError(diagnose())
+    return error
 
 
 def _scaled_system(model: LinearModel, ds: np.ndarray, du: np.ndarray) -> tuple:
