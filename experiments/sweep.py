@@ -5,7 +5,8 @@
 
 Re-running the same command skips finished runs and resumes interrupted ones from their last
 checkpoint, so a long sweep can be completed after any interruption. Results live under
-``<out>/<task>/<method>/`` (see ``autosafe_jax.runner`` for the files).
+``<out>/<task>/<method>/`` (see ``autosafe_jax.runner`` for the files). With ``--cluster`` each
+program is a Ray task instead (``experiments.cluster``); without it Ray is never imported.
 """
 
 from __future__ import annotations
@@ -71,6 +72,7 @@ def build_parser() -> argparse.ArgumentParser:
     )
     add_run_options(parser)
     add_output_options(parser)
+    add_cluster_options(parser)
     return parser
 
 
@@ -163,6 +165,43 @@ def add_output_options(parser: argparse.ArgumentParser) -> None:
         help="persistent XLA cache directory (default <out>/.jax_cache): a resumed or repeated "
         "run loads its compiled chunk from it instead of compiling again; 'none' disables it",
     )
+
+
+def add_cluster_options(parser: argparse.ArgumentParser) -> None:
+    """Where the programs train: here, one after another (default), or on a Ray cluster."""
+    parser.add_argument(
+        "--cluster",
+        default=None,
+        metavar="ADDRESS|local-ray",
+        help="train each program as a Ray task on the cluster at ADDRESS (e.g. 10.0.0.1:6379; "
+        "'local-ray' starts Ray on this machine); --out must be storage every node sees. Needs "
+        "the extra .[cluster] (experiments/cluster.py, docs/getting-started.md)",
+    )
+    parser.add_argument(
+        "--cluster-cpus",
+        type=float,
+        default=2,
+        help="CPUs each program's Ray task asks for (default 2, as --devices)",
+    )
+    parser.add_argument(
+        "--cluster-gpus",
+        type=float,
+        default=0,
+        help="GPUs each program's Ray task asks for (default 0; 1 on a cluster with GPUs)",
+    )
+
+
+def check_cluster_options(args: argparse.Namespace) -> None:
+    """One-line errors for a non-positive --cluster-cpus, a negative --cluster-gpus, or either
+    given without --cluster."""
+    if args.cluster_cpus <= 0:
+        raise SystemExit(
+            f"error: --cluster-cpus must be a positive CPU count, got {args.cluster_cpus:g}"
+        )
+    if args.cluster_gpus < 0:
+        raise SystemExit(f"error: --cluster-gpus must be >= 0, got {args.cluster_gpus:g}")
+    if not args.cluster and (args.cluster_cpus, args.cluster_gpus) != (2, 0):
+        raise SystemExit("error: --cluster-cpus and --cluster-gpus need --cluster ADDRESS")
 
 
 def sweep_config(args: argparse.Namespace, method: str) -> TrainConfig:
@@ -371,6 +410,7 @@ def main(argv: list[str] | None = None) -> int:
         )
     if args.verbose:
         os.environ["AUTOSAFE_VERBOSE"] = "1"  # read when envs_mjx is first imported, below
+    check_cluster_options(args)
     methods = parse_methods(args.methods)
     configs = [sweep_config(args, method) for method in methods]  # all checked before any runs
     out = writable_root(Path(args.out))
@@ -405,7 +445,12 @@ def main(argv: list[str] | None = None) -> int:
             "programs: " + "; ".join("+".join(configs[i].method for i in p) for p in programs),
             file=sys.stderr,
         )
-    code = run_programs(programs, configs, run_dirs, left, argv_used)
+    if args.cluster:
+        from experiments.cluster import run_on_cluster
+
+        code = run_on_cluster(build_parser(), args, programs, configs, run_dirs, argv_used)
+    else:
+        code = run_programs(programs, configs, run_dirs, left, argv_used)
     if code:
         return code
 
