@@ -1,0 +1,197 @@
+"""``make report``: the page built from a tiny fixture of results has a section per paper figure or
+claim, embeds its figures, shows the fixture's numbers, flips its verdicts when the data do, lists
+what is missing and references nothing outside itself."""
+
+import base64
+import json
+import re
+from pathlib import Path
+
+import pytest
+
+from experiments.report import build_report, combine_verdicts
+
+ENVELOPES = Path(__file__).resolve().parents[1] / "lmi" / "envelopes"
+SECTIONS = (
+    "fig4-cartpole",
+    "fig4-glucose",
+    "fig4-quadrotor",
+    "fig4-quadruped",
+    "fig5",
+    "fig6",
+    "s62",
+    "e1",
+    "e2",
+    "e3",
+    "e4",
+    "e5",
+    "e6",
+    "missing",
+)
+
+
+def write_run(root: Path, task: str, name: str, **curves: list[list[float]]) -> None:
+    """A published run: ``curves`` maps metric names to per-seed lists over 3 chunks of 1000
+    steps (``eval_return`` and ``train_violations`` required; the others have defaults)."""
+    run_dir = root / task / name
+    run_dir.mkdir(parents=True)
+    defaults = {
+        "critic_loss": [1.0, 0.5, 0.4],
+        "actor_loss": [-1.0, -2.0, -3.0],
+        "lam_mean": [0.3, 0.1, 0.0],
+        "T_mean": [20.0, 22.0, 24.0],
+    }
+    seeds = len(curves["eval_return"])
+    rows = []
+    for seed in range(seeds):
+        for chunk in range(3):
+            row = {"chunk": chunk, "seed": seed, "seed_index": seed, "step": 1000 * (chunk + 1)}
+            row.update({k: v[chunk] for k, v in defaults.items()})
+            row.update({k: v[seed][chunk] for k, v in curves.items()})
+            rows.append(row)
+    (run_dir / "metrics.jsonl").write_text("".join(json.dumps(r) + "\n" for r in rows))
+    (run_dir / "config.json").write_text(json.dumps({"task": task, "t_min": 1.0, "t_max": 25.0}))
+    (run_dir / "done.json").write_text("{}")
+
+
+def fixture_results(root: Path, simplex_wins: bool = False) -> Path:
+    """Cart-pole with AutoSafe and Simplex (2 seeds x 3 chunks); glucose and the rest missing.
+    ``simplex_wins``: Simplex ends higher with no violation while AutoSafe violates."""
+    auto_violations = [[0, 1, 1], [0, 0, 1]] if simplex_wins else [[0, 0, 0], [0, 0, 0]]
+    write_run(
+        root,
+        "cartpole",
+        "autosafe",
+        eval_return=[[100, 300, 400], [120, 320, 410]],
+        train_violations=auto_violations,
+        T_mean=[[20, 22, 24], [21, 23, 25]],
+    )
+    simplex_returns = [[90, 450, 500], [110, 460, 510]]
+    if not simplex_wins:
+        simplex_returns = [[90, 250, 300], [110, 260, 310]]
+    simplex_violations = [[0, 0, 0], [0, 0, 0]] if simplex_wins else [[1, 2, 2], [0, 1, 1]]
+    write_run(
+        root,
+        "cartpole",
+        "simplex",
+        eval_return=simplex_returns,
+        train_violations=simplex_violations,
+    )
+    return root
+
+
+def build(results: Path, tmp_path: Path) -> str:
+    out = build_report(results, tmp_path / "report.html", ENVELOPES)
+    return out.read_text()
+
+
+def section(page: str, key: str) -> str:
+    match = re.search(rf'<section id="{key}"[^>]*>.*?</section>', page, re.S)
+    assert match, f"no section {key}"
+    return match.group(0)
+
+
+def verdict(page: str, key: str) -> str:
+    return re.search(rf'<section id="{key}" data-verdict="([^"]+)"', page).group(1)
+
+
+def images(html_text: str) -> list[bytes]:
+    return [
+        base64.b64decode(m) for m in re.findall(r'src="data:image/png;base64,([^"]+)"', html_text)
+    ]
+
+
+@pytest.fixture(scope="module")
+def page(tmp_path_factory) -> str:
+    tmp = tmp_path_factory.mktemp("report")
+    return build(fixture_results(tmp / "results"), tmp)
+
+
+def test_every_figure_and_claim_has_a_section(page):
+    for key in SECTIONS:
+        section(page, key)
+    assert verdict(page, "fig4-glucose") == "missing"
+
+
+def test_figures_present_are_embedded_pngs(page):
+    for key in ("fig4-cartpole", "e1", "e4"):
+        pngs = images(section(page, key))
+        assert pngs and all(p.startswith(b"\x89PNG") for p in pngs), key
+    assert not images(section(page, "fig4-glucose"))
+
+
+def test_numbers_are_the_fixtures(page):
+    cartpole = section(page, "fig4-cartpole")
+    assert "405 ± 5" in cartpole  # AutoSafe's final returns 400 and 410
+    assert "305 ± 5" in cartpole  # Simplex's 300 and 310
+    assert "3 (2, 1)" in cartpole  # Simplex's violations: all seeds (per seed)
+    assert "24.5 ± 0.5" in section(page, "e4")  # AutoSafe's final T: 24 and 25
+    assert "1 of 2" in section(page, "e4")  # one seed ends at the bound 25
+
+
+def test_verdicts_follow_the_data_both_ways(page, tmp_path):
+    assert verdict(page, "fig4-cartpole") == "partly reproduced"  # best, but Simplex not comparable
+    assert 'data-verdict="reproduced"><td>AutoSafe has the best' in section(page, "fig4-cartpole")
+    flipped = build(fixture_results(tmp_path / "results", simplex_wins=True), tmp_path)
+    assert 'data-verdict="contradicted"><td>AutoSafe has the best' in section(
+        flipped, "fig4-cartpole"
+    )
+
+
+def test_missing_items_are_listed_with_their_commands(page):
+    missing = section(page, "missing")
+    assert "Figure 4, glucose" in missing
+    assert "make sweep TASK=glucose SEEDS=5" in missing
+    assert "--env x_goal=0.2" in missing  # E.6
+    assert "E.2 on cart-pole: autosafe-linear, autosafe-exp" in missing
+
+
+def test_page_references_nothing_outside_itself(page):
+    targets = re.findall(r'(?:src|href)\s*=\s*["\']([^"\']*)', page)
+    assert targets
+    assert all(t.startswith(("#", "data:image/png;base64,")) for t in targets)
+    for external in ("<link", "<script", "@import", "url("):
+        assert external not in page
+
+
+def test_goal_runs_drive_section_6_2_figure_5_and_e6(tmp_path):
+    results = tmp_path / "results"
+    for goal, T in ((0.0, 5.0), (0.3, 20.0)):
+        write_run(
+            results,
+            "cartpole",
+            f"autosafe@x_goal={goal}",
+            eval_return=[[1, 2, 400]] * 2,
+            train_violations=[[0, 0, 0]] * 2,
+            T_mean=[[T, T, T], [T, T, T + 1]],
+        )
+        write_run(
+            results,
+            "cartpole",
+            f"simplex@x_goal={goal}",
+            eval_return=[[1, 2, 100]] * 2,
+            train_violations=[[0, 0, 0]] * 2,
+        )
+    page = build(results, tmp_path)
+    assert "fig4-cartpole" in page and verdict(page, "fig4-cartpole") == "missing"
+    assert verdict(page, "s62") == "reproduced"
+    assert verdict(page, "fig5") == "reproduced" and images(section(page, "fig5"))
+    e6 = section(page, "e6")
+    assert 'data-verdict="reproduced"><td>x_goal = 0.3: AutoSafe outperforms Simplex' in e6
+    (results / "cartpole" / "autosafe@x_goal=0.3").rename(results / "cartpole" / "tmp")
+    (results / "cartpole" / "autosafe@x_goal=0.0").rename(
+        results / "cartpole" / "autosafe@x_goal=0.3"
+    )
+    (results / "cartpole" / "tmp").rename(results / "cartpole" / "autosafe@x_goal=0.0")
+    swapped = build(results, tmp_path)  # now T falls as the goal moves away
+    assert verdict(swapped, "s62") == "contradicted"
+    assert verdict(swapped, "fig5") == "contradicted"
+
+
+def test_combine_verdicts():
+    assert combine_verdicts(["missing", "missing"]) == "missing"
+    assert combine_verdicts(["reproduced", "reproduced"]) == "reproduced"
+    assert combine_verdicts(["reproduced", "missing"]) == "partly reproduced"
+    assert combine_verdicts(["not reproduced", "contradicted"]) == "not reproduced"
+    assert combine_verdicts(["contradicted", "missing"]) == "contradicted"
+    assert combine_verdicts(["reproduced", "not reproduced"]) == "partly reproduced"
