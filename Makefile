@@ -9,19 +9,22 @@ SEEDS   ?= 5
 METHODS ?=
 STEPS   ?=
 OUT     ?= runs
+# A Ray cluster's address (or local-ray) to train the sweep's programs on; empty: this machine.
+CLUSTER ?=
 
 # Two host devices so that both CPU cores work on the seed axis (the benches; the sweep's
 # --devices defaults to the same 2).
 HOST_DEVICES ?= --xla_force_host_platform_device_count=2
 
-.PHONY: install test lint sweep plot publish bench bench-peer envelopes verify-envelopes show clean
+.PHONY: install test lint sweep plot publish report bench bench-peer deploy-demo envelopes verify-envelopes show clean
 
 install: $(STAMP)
 
 $(STAMP): pyproject.toml
 	test -x $(PY) || $(PYTHON) -m venv $(VENV)
 	$(PY) -m pip install -q --upgrade pip
-	$(PY) -m pip install -q -e '.[dev]'
+	$(PY) -m pip install -q -e '.[dev,deploy,cluster]'
+	$(PY) -m pip install -q --no-deps jax2onnx==0.17.1
 	touch $(STAMP)
 
 # Two workers, one per core; a test file stays on one worker so its module fixtures compile once.
@@ -34,7 +37,8 @@ lint: $(STAMP)
 
 sweep: $(STAMP)
 	$(PY) -m experiments.sweep --task $(TASK) --seeds $(SEEDS) \
-		$(if $(METHODS),--methods $(METHODS)) $(if $(STEPS),--steps $(STEPS)) --out $(OUT)
+		$(if $(METHODS),--methods $(METHODS)) $(if $(STEPS),--steps $(STEPS)) --out $(OUT) \
+		$(if $(CLUSTER),--cluster $(CLUSTER))
 
 plot: $(STAMP)
 	$(PY) -m experiments.plot --task $(TASK) --out $(OUT)
@@ -44,6 +48,10 @@ plot: $(STAMP)
 publish: $(STAMP)
 	$(PY) -m experiments.publish --task $(TASK) --runs $(OUT)
 	$(PY) -m experiments.publish --tables-only
+
+# docs/report.html: every claim of the paper's §6 and Appendix E beside the committed results.
+report: $(STAMP)
+	$(PY) -m experiments.report
 
 bench: $(STAMP)
 	XLA_FLAGS="$(HOST_DEVICES) $(XLA_FLAGS)" $(PY) -m experiments.bench
@@ -70,6 +78,12 @@ $(JAXPEER_VENV)/.installed: pyproject.toml
 
 bench-peer: $(STAMP) $(PEER_VENV)/.installed $(JAXPEER_VENV)/.installed
 	XLA_FLAGS="$(HOST_DEVICES) $(XLA_FLAGS)" $(PY) -m experiments.bench_peer
+
+# Continual learning on a mismatched cart-pole (plant, actor and learner processes on localhost):
+# pre-trains in simulation first (resumed if already there); MINUTES of live learning.
+MINUTES ?= 10
+deploy-demo: $(STAMP)
+	$(PY) -m experiments.deploy_demo --minutes $(MINUTES) --out $(OUT)/deploy-demo
 
 # Regenerate / re-verify the committed safety envelopes (offline, cvxpy + Clarabel).
 envelopes: $(STAMP)

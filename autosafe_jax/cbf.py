@@ -152,7 +152,7 @@ def cbf_filter(
     def one(a: jax.Array, err: jax.Array) -> tuple[jax.Array, jax.Array]:
         r = r0 + R @ err
         action = solve(a, G, r, low, high, penalty)
-        violation = jnp.max(G @ jax.lax.stop_gradient(action) - r, initial=0.0)
+        violation = jnp.maximum(jnp.max(G @ jax.lax.stop_gradient(action) - r), 0.0)
         return action, (violation > INFEASIBLE_TOL).astype(a.dtype)
 
     batch = a_theta.shape[:-1]

@@ -110,8 +110,11 @@ def squashed_gaussian(
     log pi_theta(a_theta) (...), including the tanh and scaling Jacobians.
     """
     std = jnp.exp(log_std)
-    noise = jax.random.normal(key, mean.shape, mean.dtype)
-    noise = jnp.where(deterministic, jnp.zeros_like(noise), noise)
+    if deterministic is True:  # no draw at all: the traced graph then has no batch-shaped RNG
+        noise = jnp.zeros_like(mean)  # (ONNX export, shape-polymorphic batches)
+    else:
+        noise = jax.random.normal(key, mean.shape, mean.dtype)
+        noise = jnp.where(deterministic, jnp.zeros_like(noise), noise)
     u = mean + std * noise
     squashed = jnp.tanh(u)
     half_range = 0.5 * (high - low)

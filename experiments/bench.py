@@ -35,7 +35,9 @@ from datetime import datetime, timezone
 from pathlib import Path
 from typing import Any
 
-SECTIONS = ("flops", "peak", "headline", "scaling", "tasks", "quadruped", "grid")
+import numpy as np
+
+SECTIONS = ("flops", "peak", "headline", "scaling", "tasks", "quadruped", "grid", "deploy")
 PAPER_METHODS = "autosafe,sac,simplex,adalam,residual,lyapunov,lagrangian"
 QUADROTOR_PANEL_SEED_STEPS = 7 * 5 * 1_000_000  # Figure 4's quadrotor panel (Table 2)
 MATMUL_SHAPES = {  # name: (lhs, rhs, contraction) for the dense layers of width 256, batch 128
@@ -427,12 +429,58 @@ def peak_point(spec: dict[str, Any]) -> dict[str, Any]:
     return {**spec, "by_devices": results}
 
 
+def action_latencies(policy: Any, obs: np.ndarray, e: np.ndarray, calls: int) -> np.ndarray:
+    """Seconds per ``policy(obs, e)`` call for one observation, ``calls`` times after a warm-up."""
+    for _ in range(min(200, calls)):
+        policy(obs, e)
+    times = np.empty(calls)
+    for i in range(calls):
+        start = time.perf_counter()
+        policy(obs, e)
+        times[i] = time.perf_counter() - start
+    return times
+
+
+def latency_point(spec: dict[str, Any]) -> dict[str, Any]:
+    """Per-action latency of the exported policy (numpy and onnxruntime) at the paper's sizes,
+    one observation per call, this process pinned to one core."""
+    import tempfile
+
+    import jax
+    import jax.numpy as jnp
+
+    from autosafe_jax.config import paper_config
+    from autosafe_jax.deploy import NumpyPolicy, OnnxPolicy, export_arrays, export_onnx
+    from autosafe_jax.networks import Actor
+    from autosafe_jax.tasks import make_env
+
+    os.sched_setaffinity(0, {sorted(os.sched_getaffinity(0))[0]})
+    config = paper_config(spec["task"], spec["method"])
+    env = make_env(config)
+    actor = Actor(hidden=config.hidden, action_size=int(env.action_size))
+    params = actor.init(jax.random.PRNGKey(0), jnp.zeros(int(env.observation_size)))
+    state = env.reset(jax.random.PRNGKey(1))
+    obs, e = np.asarray(state.obs), np.asarray(state.safety_state)
+    out: dict[str, Any] = {**spec, "hidden": list(config.hidden)}
+    with tempfile.TemporaryDirectory() as tmp:
+        np.savez(Path(tmp) / "policy.npz", **export_arrays(config, params))
+        (Path(tmp) / "policy.onnx").write_bytes(export_onnx(config, params))
+        runtimes = {"numpy": NumpyPolicy(Path(tmp) / "policy.npz")}
+        runtimes["onnxruntime"] = OnnxPolicy(Path(tmp) / "policy.onnx")
+        for name, policy in runtimes.items():
+            times = action_latencies(policy, obs, e, spec["calls"]) * 1e6
+            out[name] = {f"p{q}_us": float(np.percentile(times, q)) for q in (50, 99)}
+            out[name]["max_us"] = float(times.max())
+    return out
+
+
 WORKERS = {
     "train": train_point,
     "flops": flops_point,
     "peak": peak_point,
     "env_step": env_step_point,
     "program": program_point,
+    "latency": latency_point,
 }
 
 
@@ -454,7 +502,9 @@ def xla_flags(devices: int) -> str:
 
 def measure(spec: dict[str, Any], devices: int, python: str = sys.executable) -> dict[str, Any]:
     """Run one worker in a fresh process with ``devices`` host devices; errors become a row."""
-    env = dict(os.environ, XLA_FLAGS=xla_flags(devices))
+    # One BLAS thread: the deployment latency is measured on one core (the others do not care).
+    env = dict(os.environ, XLA_FLAGS=xla_flags(devices), OMP_NUM_THREADS="1")
+    env.update(OPENBLAS_NUM_THREADS="1", MKL_NUM_THREADS="1")
     cmd = [python, "-m", "experiments.bench", "--worker", json.dumps(spec)]
     proc = subprocess.run(
         cmd, env=env, stdout=subprocess.PIPE, text=True, cwd=Path(__file__).resolve().parent.parent
@@ -585,7 +635,22 @@ def report(result: dict[str, Any]) -> str:
         parts.append(quadruped_report(result["quadruped"], update_flops, peak))
     if result.get("grid"):
         parts.append(grid_report(result["grid"]))
+    if result.get("deploy") and "error" not in result["deploy"]:
+        parts.append(deploy_report(result["deploy"]))
     return "\n".join(parts)
+
+
+def deploy_report(point: dict[str, Any]) -> str:
+    """The deployment row: per-action latency p50 / p99 per runtime against the 20 ms budget."""
+    rows = [
+        [name, point[name]["p50_us"], point[name]["p99_us"], point[name]["max_us"]]
+        for name in ("numpy", "onnxruntime")
+    ]
+    title = (
+        f"\ndeployment ({point['task']}/{point['method']}, hidden {point['hidden']}, one core, "
+        "one observation per call; the 50 Hz budget is 20,000 us):\n"
+    )
+    return title + format_table(["runtime", "p50 us", "p99 us", "max us"], rows)
 
 
 def grid_report(section: dict[str, Any]) -> str:
@@ -747,6 +812,9 @@ def add_section_options(parser: argparse.ArgumentParser) -> None:
     parser.add_argument(
         "--grid-seeds", type=int, default=5, help="seeds per method in the grid section"
     )
+    parser.add_argument(
+        "--latency-calls", type=int, default=20_000, help="timed calls per runtime (deploy)"
+    )
     parser.add_argument("--worker", default=None, help=argparse.SUPPRESS)
 
 
@@ -758,6 +826,7 @@ def apply_quick(args: argparse.Namespace) -> None:
     args.matmul_reps, args.update_reps = 20, 10
     args.quadruped_chunk_steps, args.env_steps = 100, 20
     args.grid_tasks, args.grid_methods, args.grid_seeds = "cartpole", "autosafe,sac", 2
+    args.latency_calls = 200
 
 
 def run_sections(args: argparse.Namespace) -> dict[str, Any]:
@@ -811,6 +880,10 @@ def run_sections(args: argparse.Namespace) -> dict[str, Any]:
         cartpole = result["grid"].get("cartpole", {})
         for key in ("grid_seed_steps_per_s", "single_seed_steps_per_s", "grid_speedup"):
             result[key] = cartpole.get(key)
+    if "deploy" in sections:
+        log("deployment: per-action latency of the exported policy on one core")
+        spec = dict(kind="latency", task="cartpole", method="autosafe", calls=args.latency_calls)
+        result["deploy"] = measure(spec, 1)
     return result
 
 

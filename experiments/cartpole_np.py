@@ -20,7 +20,7 @@ OBS_SIZE = 9
 
 @dataclasses.dataclass(frozen=True)
 class NumpyCartPoleParams:
-    """The defaults of ``envs_mjx.cartpole.CartPoleParams`` (friction off)."""
+    """The defaults of ``envs_mjx.cartpole.CartPoleParams`` (viscous friction off)."""
 
     cart_mass: float = model.CART_MASS
     pole_mass: float = model.POLE_MASS
@@ -36,6 +36,8 @@ class NumpyCartPoleParams:
     substeps: int = 4
     x_limit: float = model.X_LIMIT
     theta_limit: float = model.THETA_LIMIT
+    cart_friction: float = 0.0  # N s/m
+    pole_friction: float = 0.0  # N m s
 
 
 def dynamics(p: NumpyCartPoleParams, s: np.ndarray, force: float) -> np.ndarray:
@@ -44,8 +46,10 @@ def dynamics(p: NumpyCartPoleParams, s: np.ndarray, force: float) -> np.ndarray:
     mc, mp, l = p.cart_mass, p.pole_mass, p.half_length
     total = mc + mp
     sin, cos = np.sin(theta), np.cos(theta)
-    tmp = (force + mp * l * theta_dot**2 * sin) / total
-    theta_acc = (p.gravity * sin - cos * tmp) / (l * (4.0 / 3.0 - mp * cos**2 / total))
+    tmp = (force + mp * l * theta_dot**2 * sin - p.cart_friction * x_dot) / total
+    theta_acc = (p.gravity * sin - cos * tmp - p.pole_friction * theta_dot / (mp * l)) / (
+        l * (4.0 / 3.0 - mp * cos**2 / total)
+    )
     x_acc = tmp - mp * l * theta_acc * cos / total
     return np.array([x_dot, x_acc, theta_dot, theta_acc])
 

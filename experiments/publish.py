@@ -304,11 +304,64 @@ def runs_kind(root: Path) -> str:
     return table(header, rows)
 
 
+def deploy_kind(root: Path) -> str:
+    """The continual-learning demo's figures (``root/summary.json``, ``make deploy-demo``)."""
+    n = json.loads((root / "summary.json").read_text())
+    fmt = lambda x, places=1: "n/a" if x is None else f"{x:,.{places}f}"  # noqa: E731
+    rows = [
+        ["live learning on the mismatched plant", f"{n['seconds'] / 60:.1f} min"],
+        ["episodes / ended by a violation", f"{n['episodes']} / {n['violations']}"],
+        ["return, first fifth of the episodes -> last fifth",
+         f"{fmt(n['return_first_fifth'])} -> {fmt(n['return_last_fifth'])}"],
+        ["actor steps / missed 50 Hz deadlines (actor; plant)",
+         f"{n['actor_steps']:,} / {n['actor_deadline_misses']}; {n['plant_missed_actions']}"],
+        ["slowest control step (policy and send)", f"{fmt(n['max_compute_ms'], 2)} ms"],
+        ["weight versions taken / rejected", f"{n['weight_versions']} / {n['weights_rejected']}"],
+        ["weight staleness, median / max",
+         f"{fmt(n['staleness_median_s'])} s / {fmt(n['staleness_max_s'])} s"],
+        ["mean T, first second -> last second", f"{fmt(n['T_first'])} -> {fmt(n['T_last'])}"],
+        ["learner updates", f"{n['learner_updates']:,}"],
+    ]  # fmt: skip
+    return table(["", "measured"], rows)
+
+
+def latency_kind(root: Path) -> str:
+    """The deployment row of ``make bench`` (``root/bench.json``'s ``deploy`` section)."""
+    point = json.loads((root / "bench.json").read_text())["deploy"]
+    rows = [
+        [name, f"{point[name]['p50_us']:.0f}", f"{point[name]['p99_us']:.0f}",
+         f"{point[name]['max_us']:.0f}"]
+        for name in ("numpy", "onnxruntime")
+    ]  # fmt: skip
+    return table(["runtime (one core, one observation)", "p50 µs", "p99 µs", "max µs"], rows)
+
+
+def cluster_kind(root: Path) -> str:
+    """The Ray scaling note's figures (``root/cluster.json``, ``python -m experiments.cluster
+    --measure``): the same tiny sweep locally and on the local cluster."""
+    n = json.loads((root / "cluster.json").read_text())
+    loads = [x for r in n["rounds"] for x in r["load_before"]]
+    times = [r[k] for r in n["rounds"] for k in ("local_s", "cluster_s")]
+    rows = [
+        ["local sweep (median of rounds)", f"{n['local_s']:.1f} s"],
+        [f"{n['nodes']}-node local Ray cluster (median)", f"{n['cluster_s']:.1f} s"],
+        ["cluster / local", f"{n['cluster_over_local']:.2f}"],
+        ["starting the cluster (once)", f"{n['cluster_start_s']:.1f} s"],
+        ["single rounds", f"{min(times):.1f} to {max(times):.1f} s"],
+        ["load average before the rounds", f"{min(loads):.1f} to {max(loads):.1f}"],
+        ["metrics equal", "yes" if n["metrics_equal"] else "no"],
+    ]
+    return table(["", "measured"], rows)
+
+
 KINDS: dict[str, Callable[[Path], str]] = {
     "summary": summary_kind,
     "curve": curve_kind,
     "timing": timing_kind,
     "runs": runs_kind,
+    "deploy": deploy_kind,
+    "latency": latency_kind,
+    "cluster": cluster_kind,
 }
 
 

@@ -11,17 +11,30 @@ from pathlib import Path
 import jax
 import jax.numpy as jnp
 import numpy as np
+import pytest
 
 import envs_mjx
 from experiments import bench
-from experiments.cartpole_np import NumpyCartPole, observation, reward, rk4_hold, violated
+from experiments.cartpole_np import (
+    NumpyCartPole,
+    NumpyCartPoleParams,
+    observation,
+    reward,
+    rk4_hold,
+    violated,
+)
 
 ROOT = Path(__file__).parent.parent
 
 
-def test_numpy_cartpole_step_matches_jax_env():
-    env = envs_mjx.make("cartpole")
-    port = NumpyCartPole(seed=0)
+# The nominal plant, and the deployment demo's mismatched one (friction and heavier masses).
+PLANTS = [{}, {"cart_friction": 10.0, "pole_friction": 0.003, "cart_mass": 1.2, "pole_mass": 0.29}]
+
+
+@pytest.mark.parametrize("plant", PLANTS)
+def test_numpy_cartpole_step_matches_jax_env(plant):
+    env = envs_mjx.make("cartpole", **plant)
+    port = NumpyCartPole(NumpyCartPoleParams(**plant), seed=0)
     step = jax.jit(env.step)
     rng = np.random.default_rng(0)
     start = env.reset(jax.random.PRNGKey(0))

@@ -13,7 +13,7 @@ import numpy as np
 import pytest
 
 from autosafe_jax.config import smoke_config
-from autosafe_jax.deploy import COMPOSE, NumpyPolicy, export_arrays, main
+from autosafe_jax.deploy import COMPOSE, NumpyPolicy, OnnxPolicy, export_arrays, export_onnx, main
 from autosafe_jax.inference import make_policy
 from autosafe_jax.methods import method_of
 from autosafe_jax.networks import Actor
@@ -35,41 +35,82 @@ def probe_states(env, P: np.ndarray, count: int, seed: int = 0) -> tuple[np.ndar
     return obs.astype(np.float32), e
 
 
-@pytest.mark.parametrize("method", sorted(COMPOSE))
-def test_numpy_policy_matches_the_jax_policy_on_states_inside_on_and_outside(tmp_path, method):
+def probe_setup(method: str):
+    """A cart-pole config for ``method``, actor weights scaled up so the temperature head and
+    the mean move across their ranges, the JAX policy's outputs on 10^4 probe states."""
     config = smoke_config("cartpole", method, hidden=(32, 32))
     features = 9 + method_of(config).obs_extra
     params = Actor(hidden=(32, 32), action_size=1).init(jax.random.PRNGKey(1), jnp.zeros(features))
-    # Weights scaled up so the temperature head and the mean move across their ranges.
     params = jax.tree.map(lambda x: 3.0 * x, params)
-    path = tmp_path / "policy.npz"
-    np.savez(path, **export_arrays(config, params))
     fn, env, constants = make_policy(config)
     obs, e = probe_states(env, np.asarray(constants.P), 10_000)
     action, extras = jax.jit(fn, static_argnums=4)(params, obs, e, jax.random.PRNGKey(0), True)
-    got, got_extras = NumpyPolicy(path)(obs, e)
-    # The numpy path is float64, so these are the JAX float32 path's own rounding: actions to
-    # 1e-5 of the action range (60 N here; through tanh at +-30 N it is ~1e-4 N), lam to 3e-5
-    # (at T = 25 a rounding of e'Pe near 1 moves lam by 25 lam times it), T and risk to 1e-5.
+    return config, params, constants, (obs, e), (np.asarray(action), extras)
+
+
+def assert_same_policy(method, constants, got, got_extras, action, extras, lam_atol=3e-5):
+    """An exported policy's outputs against the JAX policy's, to float32 rounding: actions to
+    1e-5 of the action range (60 N here; through tanh at +-30 N it is ~1e-4 N), lam to
+    ``lam_atol`` (at T = 25 a rounding of e'Pe near 1 moves lam by 25 lam times it), T and
+    the risk to 1e-5 relative."""
     span = float(np.max(np.asarray(constants.high - constants.low)))
+    # The CBF filter's closed form picks the best of its pieces; where two pieces' objectives
+    # tie to float32 precision, float32 and float64 may pick either (up to ~2e-4 of the range).
+    action_tol = (1e-3 if method == "cbf" else 1e-5) * span
     for name in ("a_theta", "a_safe"):
         np.testing.assert_allclose(got_extras[name], np.asarray(extras[name]), atol=1e-5 * span)
-    # Simplex switches at e'Pe = 1 exactly: on the boundary float32 and float64 may fall on
+    # Simplex switches at e'Pe = 1 exactly: on the boundary the two roundings may fall on
     # either side, so there the action must be one of the two it switches between.
     decided = np.abs(np.asarray(extras["risk"]) - 1.0) > 1e-5
     decided |= method != "simplex"
-    np.testing.assert_allclose(
-        np.where(decided[..., None], got, np.asarray(action)), np.asarray(action), atol=1e-5 * span
-    )
+    np.testing.assert_allclose(np.where(decided[..., None], got, action), action, atol=action_tol)
     if method == "simplex":
         either = np.isclose(got, got_extras["a_safe"]) | np.isclose(got, got_extras["a_theta"])
         assert np.all(either) and np.sum(~decided) < len(decided) // 2
-    np.testing.assert_allclose(got_extras["lam"], np.asarray(extras["lam"]), atol=3e-5)
+    np.testing.assert_allclose(got_extras["lam"], np.asarray(extras["lam"]), atol=lam_atol)
     for name in ("T", "risk"):
         np.testing.assert_allclose(got_extras[name], np.asarray(extras[name]), rtol=1e-5, atol=1e-6)
     if method.startswith("autosafe"):  # the probes reach lam 0 < lam < 1 and lam = 1
         lam = got_extras["lam"]
         assert np.any((lam > 0.01) & (lam < 0.99)) and np.any(lam == 1.0)
+
+
+@pytest.mark.parametrize("method", sorted(COMPOSE))
+def test_numpy_policy_matches_the_jax_policy_on_states_inside_on_and_outside(tmp_path, method):
+    config, params, constants, (obs, e), (action, extras) = probe_setup(method)
+    path = tmp_path / "policy.npz"
+    np.savez(path, **export_arrays(config, params))
+    got, got_extras = NumpyPolicy(path)(obs, e)
+    # The numpy path is float64, so the differences are the JAX float32 path's own rounding.
+    assert_same_policy(method, constants, got, got_extras, action, extras)
+
+
+def test_the_numpy_policy_explores_like_the_jax_policy_with_the_same_noise(tmp_path):
+    config, params, constants, (obs, e), (deterministic, _) = probe_setup("autosafe")
+    fn, _, _ = make_policy(config)
+    key = jax.random.PRNGKey(3)
+    action, extras = jax.jit(fn, static_argnums=4)(params, obs, e, key, False)
+    noise = np.asarray(jax.random.normal(key, (len(obs), 1)))  # the policy's own draw
+    path = tmp_path / "policy.npz"
+    np.savez(path, **export_arrays(config, params))
+    got, got_extras = NumpyPolicy(path)(obs, e, noise)
+    assert_same_policy("autosafe", constants, got, got_extras, np.asarray(action), extras)
+    assert np.mean(np.abs(got - deterministic)) > 1e-2  # the noise moved the actions
+
+
+@pytest.mark.parametrize("method", sorted(COMPOSE))
+def test_onnx_policy_matches_the_jax_policy_on_states_inside_on_and_outside(tmp_path, method):
+    config, params, constants, (obs, e), (action, extras) = probe_setup(method)
+    path = tmp_path / "policy.onnx"
+    path.write_bytes(export_onnx(config, params))
+    policy = OnnxPolicy(path)
+    got, got_extras = policy(obs, e)
+    assert got.dtype == np.float32 and got.shape == action.shape
+    # onnxruntime's float32 kernels round differently from XLA's: the same bounds hold.
+    assert_same_policy(method, constants, got, got_extras, action, extras)
+    one, one_extras = policy(obs[0], e[0])  # one observation per control step, unbatched
+    assert one.shape == (1,) and one_extras["lam"].shape == ()
+    np.testing.assert_allclose(one, got[0], rtol=1e-6, atol=1e-6)
 
 
 def test_a_trained_run_exports_and_runs_where_jax_cannot_be_imported(tmp_path):
@@ -80,9 +121,12 @@ def test_a_trained_run_exports_and_runs_where_jax_cannot_be_imported(tmp_path):
         "import sys\n"
         "sys.modules['jax'] = None  # any import of jax now fails\n"
         "import numpy as np\n"
-        "from autosafe_jax.deploy import NumpyPolicy\n"
+        "from autosafe_jax.deploy import NumpyPolicy, OnnxPolicy\n"
         f"policy = NumpyPolicy({str(tmp_path / 'out' / 'policy.npz')!r})\n"
+        f"onnx = OnnxPolicy({str(tmp_path / 'out' / 'policy.onnx')!r})\n"
         "action, extras = policy(np.zeros(9, np.float32), np.zeros(4, np.float32))\n"
+        "same, _ = onnx(np.zeros(9, np.float32), np.zeros(4, np.float32))\n"
+        "assert np.allclose(action, same, atol=1e-4), (action, same)\n"
         "print(action.shape, float(extras['lam']), 'jax' in sys.modules and sys.modules['jax'])\n"
     )
     done = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True)
@@ -91,10 +135,36 @@ def test_a_trained_run_exports_and_runs_where_jax_cannot_be_imported(tmp_path):
     assert shape == "(1,)" and 0.0 < float(lam) <= 1.0 and jax_loaded == "None"
 
 
-def test_the_cbf_filter_and_a_missing_run_are_one_line_errors(tmp_path, capsys):
-    config = smoke_config("cartpole", "cbf")
-    params = Actor(hidden=(16, 16), action_size=1).init(jax.random.PRNGKey(0), jnp.zeros(9))
-    with pytest.raises(ValueError, match="method 'cbf' has no numpy export"):
-        export_arrays(config, params)
+def test_the_quadrotor_cbf_exports_to_numpy_not_onnx_and_a_missing_run_is_an_error(
+    tmp_path, capsys
+):
+    config = smoke_config("quadrotor", "cbf", hidden=(16, 16))
+    fn, env, constants = make_policy(config)
+    actor = Actor(hidden=(16, 16), action_size=4)
+    params = actor.init(jax.random.PRNGKey(0), jnp.zeros(int(env.observation_size)))
+    with pytest.raises(ValueError, match="no ONNX export.*--format npz"):
+        export_onnx(config, params)
+    np.savez(tmp_path / "policy.npz", **export_arrays(config, params))
+    obs, e = probe_states(env, np.asarray(constants.P), 200)
+    action, extras = jax.jit(fn, static_argnums=4)(params, obs, e, jax.random.PRNGKey(0), True)
+    got, _ = NumpyPolicy(tmp_path / "policy.npz")(obs, e)
+    # The JAX policy's filter is qpax's float32 interior point (50 iterations), the port an
+    # exact float64 solver: they agree on most states, and where they do not, the port's action
+    # is the better solution of the filter's problem (never a worse objective).
+    span = float(np.max(np.asarray(constants.high - constants.low)))
+    close = np.all(np.abs(got - np.asarray(action)) <= 2e-3 * span, axis=-1)
+    assert np.mean(close) > 0.9
+    a_theta = np.asarray(extras["a_theta"], np.float64)
+    G, r0, R = (
+        np.asarray(x, np.float64) for x in (constants.cbf_G, constants.cbf_r0, constants.cbf_R)
+    )
+    r = r0 + e.astype(np.float64) @ R.T
+
+    def objective(a: np.ndarray) -> np.ndarray:
+        slack = np.maximum(a @ G.T - r, 0.0).sum(-1)
+        return 0.5 * np.sum((a - a_theta) ** 2, -1) + 100.0 * slack
+
+    assert np.all(objective(got) <= objective(np.asarray(action, np.float64)) + 1e-4)
+    assert np.mean(np.abs(got - a_theta).max(-1) > 1e-3) > 0.05  # the filter acted
     assert main(["export", str(tmp_path / "nothing"), "--out", str(tmp_path / "out")]) == 1
     assert "is not a run directory" in capsys.readouterr().err
