@@ -401,6 +401,47 @@ def run_programs(
     return 0
 
 
+def announce(
+    args: argparse.Namespace,
+    methods: list[str],
+    configs: list[TrainConfig],
+    run_dirs: list[Path],
+    left: list[int],
+) -> None:
+    """Print what the sweep will train (seed-steps left of the whole budget), the warm-up
+    warnings and the runs already finished."""
+    print(
+        f"sweep {args.task}: {', '.join(methods)} x {args.seeds} seeds; {sum(left):.3g} "
+        f"seed-steps to train ({sum(c.seeds * c.total_steps for c in configs):.3g} in all)",
+        file=sys.stderr,
+    )
+    for config in configs:
+        if (warning := warmup_warning(config)) is not None:
+            print(warning, file=sys.stderr)
+    for run_dir in run_dirs:
+        if (run_dir / "done.json").exists():
+            print(f"[{args.task}/{run_dir.name}] already finished in {run_dir}", file=sys.stderr)
+
+
+def plan_programs(
+    args: argparse.Namespace, configs: list[TrainConfig], run_dirs: list[Path]
+) -> list[list[int]]:
+    """The programs to train (indices into ``configs``): each unfinished method alone with
+    ``--one-method-at-a-time``, else the grid programs ``group_runs`` forms (printed)."""
+    if args.one_method_at_a_time:
+        return [[i] for i, d in enumerate(run_dirs) if not (d / "done.json").exists()]
+    import jax
+
+    from autosafe_jax.grid import group_runs
+
+    programs = group_runs(configs, run_dirs, len(jax.local_devices()))
+    print(
+        "programs: " + "; ".join("+".join(configs[i].method for i in p) for p in programs),
+        file=sys.stderr,
+    )
+    return programs
+
+
 def main(argv: list[str] | None = None) -> int:
     """Entry point: run (or resume, or skip) each method, then draw the task's figure."""
     args = build_parser().parse_args(argv)
@@ -415,7 +456,6 @@ def main(argv: list[str] | None = None) -> int:
     configs = [sweep_config(args, method) for method in methods]  # all checked before any runs
     out = writable_root(Path(args.out))
     use_cpu_devices(args.devices)
-    from autosafe_jax.grid import group_runs
     from autosafe_jax.runner import enable_compile_cache
 
     argv_used = sys.argv[1:] if argv is None else argv
@@ -424,27 +464,8 @@ def main(argv: list[str] | None = None) -> int:
     started = time.perf_counter()
     run_dirs = [out / args.task / run_name(c) for c in configs]
     left = [seed_steps_left(c, d) for c, d in zip(configs, run_dirs, strict=True)]
-    print(
-        f"sweep {args.task}: {', '.join(methods)} x {args.seeds} seeds; {sum(left):.3g} "
-        f"seed-steps to train ({sum(c.seeds * c.total_steps for c in configs):.3g} in all)",
-        file=sys.stderr,
-    )
-    for config in configs:
-        if (warning := warmup_warning(config)) is not None:
-            print(warning, file=sys.stderr)
-    for run_dir in run_dirs:
-        if (run_dir / "done.json").exists():
-            print(f"[{args.task}/{run_dir.name}] already finished in {run_dir}", file=sys.stderr)
-    if args.one_method_at_a_time:
-        programs = [[i] for i, d in enumerate(run_dirs) if not (d / "done.json").exists()]
-    else:
-        import jax
-
-        programs = group_runs(configs, run_dirs, len(jax.local_devices()))
-        print(
-            "programs: " + "; ".join("+".join(configs[i].method for i in p) for p in programs),
-            file=sys.stderr,
-        )
+    announce(args, methods, configs, run_dirs, left)
+    programs = plan_programs(args, configs, run_dirs)
     if args.cluster:
         from experiments.cluster import run_on_cluster
 

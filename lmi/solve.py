@@ -372,22 +372,28 @@ def solve(
             raise
         # An inaccurate answer that fails the check: the shared LMI is (near) infeasible.
         raise InfeasibleError(diagnose()) from error
-    stats = problem.solver_stats
-    solve_time = stats.solve_time if stats is not None and stats.solve_time else wall
-    report = build_report(
-        envelope,
-        margins,
-        solver=used,
-        status=status,
-        solve_time_s=float(solve_time),
-        objective=float(np.linalg.slogdet(envelope.Q)[1]),
-        scales=(ds, du),
-        lyap_margin=lyap_margin,
-        notes=model.notes,
-    )
+    report = _solve_report(problem, envelope, margins, used, wall, (ds, du), lyap_margin, model)
     if vertices:
         report["vertices"] = [verify_at_vertex(envelope, v, i, tol) for i, v in enumerate(vertices)]
     return envelope, report
+
+
+def _solve_report(problem, envelope, margins, used, wall, scales, lyap_margin, model) -> dict:
+    """The JSON-able report of a verified solve: the solver's own time where it gives one,
+    else the wall time around it (``wall``)."""
+    stats = problem.solver_stats
+    solve_time = stats.solve_time if stats is not None and stats.solve_time else wall
+    return build_report(
+        envelope,
+        margins,
+        solver=used,
+        status=problem.status,
+        solve_time_s=float(solve_time),
+        objective=float(np.linalg.slogdet(envelope.Q)[1]),
+        scales=scales,
+        lyap_margin=lyap_margin,
+        notes=model.notes,
+    )
 
 
 def _no_solution_error(status, task: str, used: str, vertices, diagnose) -> SolveError:
