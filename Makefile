@@ -16,7 +16,7 @@ CLUSTER ?=
 # --devices defaults to the same 2).
 HOST_DEVICES ?= --xla_force_host_platform_device_count=2
 
-.PHONY: install test lint sweep plot publish report bench bench-peer deploy-demo envelopes verify-envelopes show clean
+.PHONY: install test lint sweep plot publish report bench bench-gpu bench-peer deploy-demo envelopes verify-envelopes show clean
 
 install: $(STAMP)
 
@@ -55,6 +55,13 @@ report: $(STAMP)
 
 bench: $(STAMP)
 	XLA_FLAGS="$(HOST_DEVICES) $(XLA_FLAGS)" $(PY) -m experiments.bench
+
+# The grid on one GPU (experiments/bench_gpu.py -> docs/bench/gpu.json), on the GPU machine's
+# own jax (jax 0.11 + CUDA; brax and mujoco not needed): .venv's python where there is one,
+# else python3. BENCH_GPU_ARGS passes options (e.g. --smoke for the CPU smoke run).
+BENCH_GPU_PY ?= $(if $(wildcard $(PY)),$(PY),python3)
+bench-gpu:
+	PYTHONUNBUFFERED=1 $(BENCH_GPU_PY) -m experiments.bench_gpu $(BENCH_GPU_ARGS)
 
 # Peer SAC implementations in their own venvs, so .venv and the tests never see torch.
 # torch==2.13.0 goes in first: it is the CPU build on disk here (any other pin downloads GBs).

@@ -15,9 +15,9 @@ more than ``INFEASIBLE_TOL``. The solution is unique (the objective is 1-strongl
   piece, and the piece with the lowest objective wins. Vectorised over the batch.
 - More dimensions (``solve_penalised``): where ``clip(a_theta)`` satisfies every row it is the
   answer (it minimises both terms) and is returned as is. Elsewhere a primal-dual interior point
-  (Mehrotra predictor-corrector) runs on the slack form that ``cbf.filter_qp`` hands to qpax,
-  without its ``SLACK_EPS`` regulariser: variables ``(a, t)``, ``min 0.5||a - a_theta||^2 +
-  rho 1't`` s.t. ``G a - t <= r``, ``t >= 0``, ``low <= a <= high``. The slacks ``t`` enter
+  (Mehrotra predictor-corrector) runs on the slack form (``cbf.filter_qp`` runs the same one in
+  float32, scaled, for a fixed count): variables ``(a, t)``, ``min 0.5||a - a_theta||^2 + rho
+  1't`` s.t. ``G a - t <= r``, ``t >= 0``, ``low <= a <= high``. The slacks ``t`` enter
   the Newton system through a diagonal block, which is eliminated, so each step solves one
   ``m x m`` positive definite system per batch element (batched ``np.linalg.solve``). The
   multipliers of ``G a - t <= r`` are the dual variables ``y in [0, rho]^p``. Where Mehrotra's

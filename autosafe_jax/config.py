@@ -59,6 +59,10 @@ class TrainConfig:
     # Use the task's robust envelope (lmi/envelopes/<task>-robust: one (P, K) for every model of
     # the range the task declares, docs/envelopes.md) instead of the nominal one.
     robust_envelope: bool = False
+    # Draw each episode's plant (training and evaluation alike) uniformly from the box of the
+    # uncertain range the task's model declares (UNCERTAIN in lmi/models/<task>.py, the range
+    # the robust envelope is certified over): domain randomisation, envs_mjx.randomise.
+    randomise_plant: bool = False
     # Method hyperparameters (docs/methods.md); each is read only by the methods named.
     lyapunov_weight: float = 1.0  # lyapunov: r' = r + w (V(e) - V(e')), V(e) = e'Pe
     lam_init: float = 0.99  # adalam*: the weight on a_safe at the start of training

@@ -209,11 +209,6 @@ def export_onnx(config: Any, params: Any, method_state: Any = None) -> bytes:
     from autosafe_jax.tasks import build_task
 
     env, constants = build_task(config, method_of(config).needs_envelope)
-    if config.method == "cbf" and int(env.action_size) > 1:
-        raise ValueError(
-            f"the CBF filter of {config.task} ({int(env.action_size)}-D actions) has no ONNX "
-            "export: its QP solver does not convert; export it with --format npz"
-        )
     n = int(np.asarray(constants.P).shape[0])
     model = to_onnx(
         deterministic_outputs(config, params, method_state),
@@ -252,6 +247,7 @@ class OnnxPolicy:
 
         options = ort.SessionOptions()
         options.intra_op_num_threads = options.inter_op_num_threads = 1
+        options.log_severity_level = 3  # errors only: the converter leaves unused initializers
         self.session = ort.InferenceSession(str(path), options, providers=["CPUExecutionProvider"])
 
     def __call__(self, obs: np.ndarray, safety_state: np.ndarray) -> tuple[np.ndarray, dict]:

@@ -94,6 +94,8 @@ def build_task(config: TrainConfig, needs_envelope: bool = False) -> Task:
     ``model_free_constants``; ``needs_envelope`` makes that an error naming the method."""
     spec = get_task(config.task)
     env = spec.make_env(config)
+    if config.randomise_plant:
+        env = randomised_env(env, config)
     if config.robust_envelope:
         return Task(env, frozen_constants(env, config, robust_envelope_of(spec)))
     if spec.envelope is None:
@@ -105,6 +107,25 @@ def build_task(config: TrainConfig, needs_envelope: bool = False) -> Task:
             )
         return Task(env, model_free_constants(env, config))
     return Task(env, frozen_constants(env, config, spec.envelope()))
+
+
+def randomised_env(env: Any, config: TrainConfig) -> Any:
+    """``env`` with every episode's plant drawn from its model's declared range
+    (``envs_mjx.randomise.RandomisedPlant``); a task that declares none, or an ``--env``
+    override of a drawn parameter, is a one-line ``ValueError``."""
+    from envs_mjx.randomise import RandomisedPlant, declared_ranges
+
+    try:
+        ranges = declared_ranges(env)
+    except ValueError as error:
+        raise ValueError(f"randomise_plant needs a declared range, and {error}") from None
+    fixed = sorted(set(ranges) & {name for name, _ in config.env_overrides})
+    if fixed:
+        raise ValueError(
+            f"randomise_plant draws {', '.join(fixed)} per episode; drop the env override(s) "
+            f"of {', '.join(fixed)} or the randomisation"
+        )
+    return RandomisedPlant(env, ranges)
 
 
 def frozen_constants(env: Any, config: TrainConfig, envelope: Any) -> SafetyConstants:

@@ -25,9 +25,13 @@ from typing import Any, ClassVar
 import jax
 import jax.numpy as jnp
 import numpy as np
-from brax.base import Base
-from brax.envs.base import Env, Wrapper
 from flax import struct
+
+try:  # Brax's own classes; where Brax (or the mujoco it imports) is missing, the same interface
+    from brax.base import Base
+    from brax.envs.base import Env, Wrapper
+except ModuleNotFoundError:  # e.g. a GPU image with no Brax/MJX: the ODE tasks need neither
+    from envs_mjx.brax_compat import Base, Env, Wrapper
 
 
 @struct.dataclass
@@ -97,6 +101,9 @@ class SafeEnv(Env, abc.ABC):
     name: ClassVar[str]
     params_type: ClassVar[type]
     model_name: ClassVar[str | None] = None
+    # Model parameter name -> params field, where the model's declared uncertain range
+    # (``UNCERTAIN`` in lmi/models/<model>.py) names a parameter otherwise (envs_mjx.randomise).
+    uncertain_fields: ClassVar[dict[str, str]] = {}
 
     def __init__(self, params: Any, model: Any = None) -> None:
         from lmi.models import load_model  # numpy only; no cvxpy import

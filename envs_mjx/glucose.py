@@ -109,6 +109,7 @@ class Glucose(OdeTask):
     name: ClassVar[str] = "glucose"
     params_type: ClassVar[type] = GlucoseParams
     model_name: ClassVar[str] = "glucose"
+    uncertain_fields: ClassVar[dict[str, str]] = {"n_decay": "n"}
     time_unit: ClassVar[str] = "min"
     state_units: ClassVar[tuple[str, ...]] = ("mg/dL", "1/min", "uU/mL")
     action_units: ClassVar[tuple[str, ...]] = ("uU/mL/min",)

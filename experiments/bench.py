@@ -10,7 +10,9 @@ and after ``--warm-chunks`` untimed chunks; a chunk is the full training loop (e
 insert, one SAC update per env step, and the chunk's closing evaluation).
 
 Sections (``--only``): ``flops`` (XLA cost analysis of one SAC update, and the update alone
-timed in a scan), ``peak`` (matmul throughput at the update's shapes on 1 and 2 devices),
+timed in a scan), ``peak`` (matmul throughput at the update's shapes on 1 and 2 devices, and
+a plain chain of six 256x256 layers trained with 1, 3 and 8 runs per device: the big products
+alone), ``profile`` (XLA's per-op profile of one update by kind: ``experiments.profile_update``),
 ``headline`` (cart-pole, paper sizes, ``--seeds``), ``scaling`` (seeds x buffer sizes) and
 ``tasks`` (compile time and 1-seed throughput of every task at its own buffer size) and
 ``quadruped`` (the quadruped step alone, controller QP + MJX physics, for 1 and ``--seeds``
@@ -37,7 +39,19 @@ from typing import Any
 
 import numpy as np
 
-SECTIONS = ("flops", "peak", "headline", "scaling", "tasks", "quadruped", "grid", "deploy")
+from experiments.profile_update import alternatives_point, format_profile, profile_point
+
+SECTIONS = (
+    "flops",
+    "peak",
+    "profile",
+    "headline",
+    "scaling",
+    "tasks",
+    "quadruped",
+    "grid",
+    "deploy",
+)
 PAPER_METHODS = "autosafe,sac,simplex,adalam,residual,lyapunov,lagrangian"
 QUADROTOR_PANEL_SEED_STEPS = 7 * 5 * 1_000_000  # Figure 4's quadrotor panel (Table 2)
 MATMUL_SHAPES = {  # name: (lhs, rhs, contraction) for the dense layers of width 256, batch 128
@@ -313,16 +327,18 @@ def analytic_update_flops(obs: int, act: int, hidden: tuple[int, ...], batch: in
     return float(4 * a + 6 * c)
 
 
-def flops_point(spec: dict[str, Any]) -> dict[str, Any]:
-    """XLA's FLOP count of exactly one ``trainer.agent.update`` on one batch; the update alone
-    timed in a ``lax.scan`` of ``update_reps`` steps on a fixed batch."""
+def update_scan(
+    task: str, method: str, reps: int, wrap: Callable | None = None
+) -> tuple[Any, tuple, Any]:
+    """``reps`` SAC updates of ``task``/``method`` (paper sizes, one seed) on one fixed random
+    batch in one jitted ``lax.scan``: (compiled scan, its arguments, (trainer, batch)).
+    ``wrap`` replaces the update function by ``wrap(update)`` (an alternative to time)."""
     import jax
-    import jax.numpy as jnp
 
     from autosafe_jax.config import paper_config
     from autosafe_jax.train import make_train
 
-    config = paper_config(spec["task"], spec["method"], seeds=1, buffer_size=1000)
+    config = paper_config(task, method, seeds=1, buffer_size=1000)
     trainer = make_train(config)
     state = trainer.init(jax.random.PRNGKey(0))
     batch = jax.tree.map(
@@ -331,20 +347,29 @@ def flops_point(spec: dict[str, Any]) -> dict[str, Any]:
         ),
         state.buffer.data,
     )
-    key = jax.random.PRNGKey(2)
-    update = jax.jit(trainer.agent.update)
-    compiled = update.lower(state.agent, batch, key).compile()
-    cost = cost_stats(compiled)
+
+    update = wrap(trainer.agent.update) if wrap else trainer.agent.update
 
     def many(agent, keys):
-        return jax.lax.scan(lambda s, k: (trainer.agent.update(s, batch, k)[0], None), agent, keys)[
-            0
-        ]
+        step = lambda s, k: (update(s, batch, k)[0], None)  # noqa: E731
+        return jax.lax.scan(step, agent, keys)[0]
 
-    keys = jax.random.split(key, spec["update_reps"])
-    loop = jax.jit(many).lower(state.agent, keys).compile()
-    jax.block_until_ready(loop(state.agent, keys))
-    best = min(_timed(lambda: loop(state.agent, keys)) for _ in range(3))
+    args = (state.agent, jax.random.split(jax.random.PRNGKey(2), reps))
+    return jax.jit(many).lower(*args).compile(), args, (trainer, batch)
+
+
+def flops_point(spec: dict[str, Any]) -> dict[str, Any]:
+    """XLA's FLOP count of exactly one ``trainer.agent.update`` on one batch; the update alone
+    timed in a ``lax.scan`` of ``update_reps`` steps on a fixed batch."""
+    import jax
+    import jax.numpy as jnp
+
+    loop, args, (trainer, batch) = update_scan(spec["task"], spec["method"], spec["update_reps"])
+    config = trainer.config
+    update = jax.jit(trainer.agent.update)
+    cost = cost_stats(update.lower(args[0], batch, args[1][0]).compile())
+    jax.block_until_ready(loop(*args))
+    best = min(_timed(lambda: loop(*args)) for _ in range(3))
     obs = int(trainer.env.observation_size)
     act = int(trainer.env.action_size)
     return {
@@ -409,6 +434,45 @@ def matmul_rate(kind: str, devices: int, reps: int, stack: int = 8) -> float:
     return devices * reps * 2 * batch * width * width / best / 1e9
 
 
+CHAIN_LAYERS, CHAIN_WIDTH, CHAIN_BATCH = 6, 256, 128  # the layer chain of the peak section
+
+
+def chain_rate(devices: int, runs_per_device: int, reps: int) -> float:
+    """GFLOP/s of a plain chain of ``CHAIN_LAYERS`` dense ReLU layers (256x256, batch 128),
+    forward and backward with a gradient step, ``reps`` steps in a scan, vmapped over
+    ``runs_per_device`` independent weight sets per device, on ``devices`` devices at once:
+    the update's big products without anything else. FLOPs counted by hand: per step and run,
+    each layer's forward and weight gradient, and the input gradient of all but the first."""
+    import jax
+    import jax.numpy as jnp
+    import numpy as np
+    from jax.sharding import Mesh, PartitionSpec
+
+    shape = (devices, runs_per_device, CHAIN_LAYERS, CHAIN_WIDTH, CHAIN_WIDTH)
+    weights = jax.random.normal(jax.random.PRNGKey(0), shape, jnp.float32) / 16.0
+    x = jax.random.normal(jax.random.PRNGKey(1), (CHAIN_BATCH, CHAIN_WIDTH), jnp.float32)
+
+    def loss(w):
+        h = x
+        for layer in range(CHAIN_LAYERS):
+            h = jax.nn.relu(h @ w[layer])
+        return jnp.mean(h**2)
+
+    def train(w):
+        step = lambda w, _: (w - 1e-3 * jax.grad(loss)(w), None)  # noqa: E731
+        return jax.lax.scan(step, w, None, length=reps)[0]
+
+    per_device = lambda w: jax.vmap(train)(w[0])[None]  # noqa: E731
+    mesh, spec = Mesh(np.array(jax.devices()[:devices]), ("d",)), PartitionSpec("d")
+    fn = jax.jit(jax.shard_map(per_device, mesh=mesh, in_specs=spec, out_specs=spec))
+    compiled = fn.lower(weights).compile()
+    jax.block_until_ready(compiled(weights))
+    best = min(_timed(lambda: compiled(weights)) for _ in range(3))
+    products = 3 * CHAIN_LAYERS - 1
+    flops = products * 2 * CHAIN_BATCH * CHAIN_WIDTH * CHAIN_WIDTH
+    return devices * runs_per_device * reps * flops / best / 1e9
+
+
 def peak_point(spec: dict[str, Any]) -> dict[str, Any]:
     """Matmul throughput at the update's layer shapes on 1 device and on all devices."""
     import jax
@@ -421,10 +485,15 @@ def peak_point(spec: dict[str, Any]) -> dict[str, Any]:
         }
         # Backprop does one forward, one input-grad and one weight-grad matmul per layer.
         mix = len(rates) / sum(1.0 / r for r in rates.values())
-        results[str(devices)] = {"gflops": rates, "mix_gflops": mix}
+        chain = {
+            str(runs): chain_rate(devices, runs, spec["chain_reps"]) for runs in spec["chain_runs"]
+        }
+        results[str(devices)] = {"gflops": rates, "mix_gflops": mix, "chain_gflops": chain}
         log(
             f"matmul peak on {devices} device(s): mix {mix:.1f} GFLOP/s "
             + ", ".join(f"{k.split()[0]} {v:.1f}" for k, v in rates.items())
+            + "; layer chain "
+            + ", ".join(f"{v:.1f} ({r} per device)" for r, v in chain.items())
         )
     return {**spec, "by_devices": results}
 
@@ -481,6 +550,8 @@ WORKERS = {
     "env_step": env_step_point,
     "program": program_point,
     "latency": latency_point,
+    "profile": profile_point,
+    "alternatives": alternatives_point,
 }
 
 
@@ -536,17 +607,28 @@ def default_buffers(tasks: list[str]) -> list[int]:
 
 
 def fraction_of_peak(
-    row: dict[str, Any], update_flops: float | None, peak: dict | None
+    row: dict[str, Any], update_flops: float | None, peak: dict | None, of: str = "mix"
 ) -> float | None:
-    """Update FLOP/s the loop sustains over the matmul mix peak of the devices it used."""
+    """Update FLOP/s the loop sustains over a peak of the devices it used: ``of="mix"`` the
+    single products' mix, ``of="chain"`` the best layer-chain rate (None if not measured)."""
     if not update_flops or not peak or "error" in row:
         return None
     by_dev = peak.get("by_devices", {}).get(str(row["devices"]))
     if not by_dev:
         return None
+    rate = (
+        by_dev["mix_gflops"] if of == "mix" else max(by_dev.get("chain_gflops", {}).values() or [0])
+    )
+    if not rate:
+        return None
     # Padding seeds (5 seeds on 2 devices run as 6) do real work too.
     achieved = row["padded_seeds"] * row["steps_per_s_per_seed"] * update_flops
-    return achieved / (by_dev["mix_gflops"] * 1e9)
+    return achieved / (rate * 1e9)
+
+
+def percent(fraction: float | None) -> str | None:
+    """0.734 -> '73%' (None stays None)."""
+    return None if fraction is None else f"{100 * fraction:.0f}%"
 
 
 def format_table(headers: list[str], rows: list[list[Any]]) -> str:
@@ -576,11 +658,8 @@ def train_rows(
     rows = []
     for p in points:
         if "error" in p:
-            rows.append(
-                [p["task"], p["seeds"], p.get("buffer_size"), "error", None, None, None, None, None]
-            )
+            rows.append([p["task"], p["seeds"], p.get("buffer_size"), "error", *[None] * 6])
             continue
-        frac = fraction_of_peak(p, flops, peak)
         rows.append(
             [
                 p["task"],
@@ -591,7 +670,8 @@ def train_rows(
                 p["steps_per_s_per_seed"],
                 p["seed_steps_per_s"],
                 p["peak_rss_mb"],
-                None if frac is None else f"{100 * frac:.0f}%",
+                percent(fraction_of_peak(p, flops, peak)),
+                percent(fraction_of_peak(p, flops, peak, of="chain")),
             ]
         )
     return rows
@@ -607,6 +687,7 @@ TRAIN_HEADERS = [
     "seed-steps/s",
     "peak RSS MiB",
     "of peak",
+    "of chain",
 ]
 
 
@@ -624,7 +705,13 @@ def report(result: dict[str, Any]) -> str:
         )
     if peak and "error" not in peak:
         for d, v in peak["by_devices"].items():
-            parts.append(f"matmul peak, {d} device(s): {v['mix_gflops']:.1f} GFLOP/s (fwd/bwd mix)")
+            chain = ", ".join(f"{g:.1f} ({r}/device)" for r, g in v.get("chain_gflops", {}).items())
+            parts.append(
+                f"matmul peak, {d} device(s): {v['mix_gflops']:.1f} GFLOP/s (fwd/bwd mix)"
+                + (f"; layer chain {chain}" if chain else "")
+            )
+    if result.get("profile") and "error" not in result["profile"]:
+        parts.append(format_profile(result["profile"]))
     for name in ("headline", "scaling", "tasks"):
         if result.get(name):
             parts.append(
@@ -796,6 +883,15 @@ def add_section_options(parser: argparse.ArgumentParser) -> None:
         "--update-reps", type=int, default=500, help="updates in the update-only timing"
     )
     parser.add_argument(
+        "--chain-reps", type=int, default=100, help="steps per timed layer-chain call (peak)"
+    )
+    parser.add_argument(
+        "--chain-runs", default="1,3,8", help="layer-chain runs per device (peak; default 1,3,8)"
+    )
+    parser.add_argument(
+        "--profile-reps", type=int, default=200, help="updates in the per-op profile"
+    )
+    parser.add_argument(
         "--only", default=",".join(SECTIONS), help=f"comma-separated sections: {','.join(SECTIONS)}"
     )
     parser.add_argument(
@@ -824,6 +920,7 @@ def apply_quick(args: argparse.Namespace) -> None:
     args.chunk_steps, args.warm_chunks, args.timed_chunks = 100, 1, 1
     args.tasks = args.tasks or "cartpole"
     args.matmul_reps, args.update_reps = 20, 10
+    args.chain_reps, args.chain_runs, args.profile_reps = 2, "1,2", 5
     args.quadruped_chunk_steps, args.env_steps = 100, 20
     args.grid_tasks, args.grid_methods, args.grid_seeds = "cartpole", "autosafe,sac", 2
     args.latency_calls = 200
@@ -865,7 +962,16 @@ def run_sections(args: argparse.Namespace) -> dict[str, Any]:
         )
     if "peak" in sections:
         log("matmul peak at the update's shapes")
-        result["peak"] = measure(dict(kind="peak", matmul_reps=args.matmul_reps), args.devices)
+        spec = dict(kind="peak", matmul_reps=args.matmul_reps, chain_reps=args.chain_reps)
+        result["peak"] = measure(dict(spec, chain_runs=parse_ints(args.chain_runs)), args.devices)
+    if "profile" in sections:
+        log("per-op profile of one update")
+        spec = dict(kind="profile", task="cartpole", method=args.method)
+        result["profile"] = measure(dict(spec, update_reps=args.profile_reps), 1)
+        log(format_profile(result["profile"]))
+        log("two cuts tried against the shipped update, side by side")
+        spec = dict(spec, kind="alternatives", update_reps=args.profile_reps)
+        result["profile"]["alternatives"] = measure(spec, 1)
     cartpole_buffer = 1000 if args.quick else None
     if "headline" in sections:
         result["headline"] = [train(s, cartpole_buffer) for s in parse_ints(args.seeds)]

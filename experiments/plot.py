@@ -77,12 +77,20 @@ def mean_and_error(values: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     return mean, values.std(0, ddof=1) / np.sqrt(values.shape[0])
 
 
+def is_variant(name: str) -> bool:
+    """A run directory of a variant (``autosafe@x_goal=0.2``: the sweep's ``run_name`` appends
+    ``@key=value`` per environment override); variants belong to the ablations, not Figure 4."""
+    return "@" in name
+
+
 def methods_with_results(root: Path) -> list[str]:
-    """Method directories under ``root`` that hold a ``metrics.jsonl``: registered methods in
-    registry order, then any others alphabetically."""
+    """Method directories under ``root`` that hold a ``metrics.jsonl``, variants left out:
+    registered methods in registry order, then any others alphabetically."""
     from autosafe_jax.methods import method_names
 
-    found = {p.name for p in root.iterdir() if (p / "metrics.jsonl").exists()}
+    found = {
+        p.name for p in root.iterdir() if (p / "metrics.jsonl").exists() and not is_variant(p.name)
+    }
     registry = method_names()
     return [m for m in registry if m in found] + sorted(found - set(registry))
 

@@ -157,10 +157,17 @@ def violations_text(total: int, per_seed: list[int]) -> str:
 
 
 def method_dirs(root: Path) -> list[Path]:
-    """Method directories under ``root`` with results, in the sweep's order, then the rest."""
+    """Method directories under ``root`` with results, in the sweep's order, then the rest;
+    variants (``method@key=value``, the ablations' runs) are published but not tabled here."""
+    from experiments.plot import is_variant
+
     if not root.is_dir():
         raise ValueError(f"no results directory {root}")
-    found = {p.name: p for p in root.iterdir() if (p / "metrics.jsonl").exists()}
+    found = {
+        p.name: p
+        for p in root.iterdir()
+        if (p / "metrics.jsonl").exists() and not is_variant(p.name)
+    }
     if not found:
         raise ValueError(f"no method under {root} has metrics.jsonl")
     order = list(LABELS)
@@ -354,6 +361,58 @@ def cluster_kind(root: Path) -> str:
     return table(["", "measured"], rows)
 
 
+def profile_kind(root: Path) -> str:
+    """Where one update's time goes (``root/bench.json``'s ``profile`` section, XLA's per-op
+    profile by kind: ``experiments.profile_update``)."""
+    from experiments.profile_update import CATEGORIES
+
+    point = json.loads((root / "bench.json").read_text())["profile"]
+    rows = [
+        [name, f"{point['ms_per_update'][name]:.3f}", f"{100 * point['share'][name]:.1f}%"]
+        for name in CATEGORIES
+    ]
+    rows.append(["all operations", f"{point['op_ms_per_update']:.3f}", "100%"])
+    header = f"{point['task']}/{point['method']}, one device: what the ops do"
+    return table([header, "ms per update", "share of op time"], rows)
+
+
+def tried_kind(root: Path) -> str:
+    """The two cuts of the update tried against the shipped code, timed side by side in the
+    ``profile`` section (``root/bench.json``'s ``profile.alternatives``)."""
+    tried = json.loads((root / "bench.json").read_text())["profile"]["alternatives"]
+    o, t = tried["optimizer"], tried["twin_critic"]
+    rows = [
+        [
+            "critic's Adam step + Polyak average, µs per step",
+            f"{o['optax_us']:.0f} (optax)",
+            f"{o['fused_us']:.0f} (one pass per leaf)",
+            "bit-identical" if o["bit_identical"] else "differs",
+        ],
+        [
+            "whole update, updates/s",
+            f"{t['vmap_updates_per_s']:.0f} (nn.vmap twins)",
+            f"{t['unrolled_updates_per_s']:.0f} (unrolled twins)",
+            f"critic weights differ by up to {t['max_weight_difference']:.1e} "
+            f"after {tried['update_reps']} updates",
+        ],
+    ]
+    return table(["cut tried", "shipped", "tried", "numbers"], rows)
+
+
+def peak_kind(root: Path) -> str:
+    """The products' rates of ``make bench``'s ``peak`` section: the single products' mix and
+    the layer chain at 1, 3 and 8 runs per device (``root/bench.json``)."""
+    by_devices = json.loads((root / "bench.json").read_text())["peak"]["by_devices"]
+    runs = sorted({r for v in by_devices.values() for r in v.get("chain_gflops", {})}, key=int)
+    rows = [
+        [d, f"{v['mix_gflops']:.0f}"]
+        + [f"{v['chain_gflops'][r]:.0f}" if r in v.get("chain_gflops", {}) else "" for r in runs]
+        for d, v in sorted(by_devices.items())
+    ]
+    header = ["devices", "single products (mix), GFLOP/s"]
+    return table(header + [f"layer chain, {r} run(s)/device" for r in runs], rows)
+
+
 KINDS: dict[str, Callable[[Path], str]] = {
     "summary": summary_kind,
     "curve": curve_kind,
@@ -362,6 +421,9 @@ KINDS: dict[str, Callable[[Path], str]] = {
     "deploy": deploy_kind,
     "latency": latency_kind,
     "cluster": cluster_kind,
+    "profile": profile_kind,
+    "peak": peak_kind,
+    "tried": tried_kind,
 }
 
 

@@ -122,6 +122,14 @@ def add_run_options(parser: argparse.ArgumentParser) -> None:
         "run directory's name (<out>/<task>/<method>@x_goal=0.2), so variants never collide",
     )
     parser.add_argument(
+        "--randomise",
+        action="store_true",
+        help="draw each episode's plant (training and evaluation) uniformly from the uncertain "
+        "range the task's model declares (UNCERTAIN in lmi/models/<task>.py): domain "
+        "randomisation. Recorded in config.json (randomise_plant) and in the run directory's "
+        "name (<out>/<task>/<method>@randomised)",
+    )
+    parser.add_argument(
         "--set",
         dest="settings",
         action="append",
@@ -150,6 +158,13 @@ def add_output_options(parser: argparse.ArgumentParser) -> None:
         action="store_true",
         help="train each method in its own program, one after another (the default trains "
         "methods that can share one together: autosafe_jax.grid)",
+    )
+    parser.add_argument(
+        "--runs-per-device",
+        type=int,
+        default=None,
+        help="most runs (seeds of all methods) one grid program puts on each device (default "
+        "5 on CPU, where more were slower; no limit on a GPU or TPU, which wants width)",
     )
     parser.add_argument("--no-plot", action="store_true", help="skip the Figure 4 plot")
     parser.add_argument(
@@ -220,10 +235,26 @@ def sweep_config(args: argparse.Namespace, method: str) -> TrainConfig:
     overrides.update(parse_settings(args.settings))
     if args.env_settings:
         overrides["env_overrides"] = parse_env_settings(args.task, args.env_settings)
+    if getattr(args, "randomise", False):
+        overrides["randomise_plant"] = True
     try:
-        return paper_config(args.task, method, **overrides)
+        config = paper_config(args.task, method, **overrides)
     except ValueError as error:
         raise SystemExit(f"error: {error}") from error
+    if config.randomise_plant:
+        check_randomise(config)
+    return config
+
+
+def check_randomise(config: TrainConfig) -> None:
+    """One-line error unless plants of ``config.task`` can be drawn per episode: the task's
+    model declares an uncertain range and no ``--env`` fixes a parameter it draws."""
+    from autosafe_jax.tasks import make_env, randomised_env
+
+    try:
+        randomised_env(make_env(config), config)
+    except ValueError as error:
+        raise SystemExit(f"error: --randomise: {error}") from None
 
 
 # Fields the sweep sets itself (--task, --methods, --seeds, --seed) or that hold a structure.
@@ -315,8 +346,11 @@ def parse_env_value(name: str, raw: str, default: object) -> object:
 
 
 def run_name(config: TrainConfig) -> str:
-    """The run directory's name: the method, then ``@key=value`` per environment override."""
-    parts = [config.method]
+    """The run directory's name: the method, ``@robust`` for the robust envelope,
+    ``@randomised`` for plants drawn per episode, then ``@key=value`` per environment override
+    (so a variant never shares a directory with another)."""
+    flags = (("robust", config.robust_envelope), ("randomised", config.randomise_plant))
+    parts = [config.method, *(name for name, on in flags if on)]
     for name, value in config.env_overrides:
         text = "_".join(map(str, value)) if isinstance(value, tuple) else str(value)
         parts.append(f"{name}={text}")
@@ -423,6 +457,18 @@ def announce(
             print(f"[{args.task}/{run_dir.name}] already finished in {run_dir}", file=sys.stderr)
 
 
+def runs_per_device(requested: int | None, backend: str) -> int:
+    """The grid programs' runs per device: ``requested``, else ``grid.RUNS_PER_DEVICE`` on the
+    CPU and no limit on an accelerator. A requested count below 1 is a one-line error."""
+    from autosafe_jax.grid import RUNS_PER_DEVICE
+
+    if requested is not None and requested < 1:
+        raise SystemExit(f"error: --runs-per-device {requested}: expected a positive count")
+    if requested is not None:
+        return requested
+    return RUNS_PER_DEVICE if backend == "cpu" else 2**31 - 1
+
+
 def plan_programs(
     args: argparse.Namespace, configs: list[TrainConfig], run_dirs: list[Path]
 ) -> list[list[int]]:
@@ -434,7 +480,8 @@ def plan_programs(
 
     from autosafe_jax.grid import group_runs
 
-    programs = group_runs(configs, run_dirs, len(jax.local_devices()))
+    per_device = runs_per_device(args.runs_per_device, jax.default_backend())
+    programs = group_runs(configs, run_dirs, len(jax.local_devices()), per_device)
     print(
         "programs: " + "; ".join("+".join(configs[i].method for i in p) for p in programs),
         file=sys.stderr,

@@ -84,9 +84,12 @@ def _verify(task: str, directory: str | None, robust: bool = False) -> int:
 
         env = load_envelope(task + ROBUST_SUFFIX, directory, check_digest=False)
         summary = verify_robust(env, task)
+        drift = summary.get("least_offset_margin")
         print(
             f"{task}{ROBUST_SUFFIX}: verified at {summary['models']} models of the range "
-            f"(worst Lyapunov rate {summary['worst_lyapunov_rate']:.6g})"
+            f"(worst Lyapunov rate {summary['worst_lyapunov_rate']:.6g}"
+            + ("" if drift is None else f", least drift-invariance margin {drift:.3g}")
+            + ")"
         )
         return 0
     env = load_envelope(task, directory, check_digest=False)

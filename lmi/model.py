@@ -43,6 +43,11 @@ class LinearModel:
       safety_rows_count: how many of the first state rows are the task's real safety constraints
         (the rest are loose conditioning bounds); reports and tests use it.
       notes: free text that ends up in the human-readable report.
+      offset: (n,) constant drift of a plant whose equilibrium input is not ``a_star``
+        (discrete time only): ``e+ = A e + B u + offset``. ``None`` (the nominal model) is no
+        drift. A vertex of an uncertain range has one where the parameters move the
+        equilibrium (a heavier quadrotor needs more than the model's hover thrust); the envelope
+        must then stay invariant under it (``lmi.verify.offset_invariance``).
     """
 
     name: str
@@ -64,6 +69,7 @@ class LinearModel:
     action_scale: np.ndarray | None = None
     safety_rows_count: int | None = None
     notes: str = ""
+    offset: np.ndarray | None = None
 
     @property
     def n(self) -> int:

@@ -19,7 +19,9 @@ import numpy as np
 
 from lmi.model import LinearModel
 
-Linearise = Callable[..., tuple[np.ndarray, np.ndarray]]
+# (A, B) of the model at the given parameter values, or (A, B, offset) where the parameters move
+# the equilibrium (LinearModel.offset).
+Linearise = Callable[..., tuple[np.ndarray, ...]]
 
 
 def vertex_models(
@@ -55,9 +57,12 @@ def model_at(
     nominal: LinearModel, linearise: Linearise, values: Mapping[str, float]
 ) -> LinearModel:
     """``nominal`` with the ``(A, B)`` of ``linearise(**values)``; notes name the values."""
-    A, B = linearise(**values)
+    A, B, *drift = linearise(**values)
     notes = ", ".join(f"{name}={value:g}" for name, value in values.items())
-    return dataclasses.replace(nominal, A=np.asarray(A, float), B=np.asarray(B, float), notes=notes)
+    offset = np.asarray(drift[0], float) if drift else None
+    return dataclasses.replace(
+        nominal, A=np.asarray(A, float), B=np.asarray(B, float), offset=offset, notes=notes
+    )
 
 
 ROBUST_SUFFIX = "-robust"
@@ -65,7 +70,9 @@ ROBUST_SUFFIX = "-robust"
 
 def uncertainty(task: str) -> tuple[Linearise, dict[str, tuple[float, float]]]:
     """A shipped task's parameterised linearisation and declared ranges (``UNCERTAIN`` in
-    ``lmi/models/<task>.py``); a task that declares none is a ``ValueError`` saying so."""
+    ``lmi/models/<task>.py``); a task that declares none is a ``ValueError`` saying so. The
+    linearisation is the module's ``robust_linearisation`` where it has one (a discrete model,
+    or one whose equilibrium moves: it returns ``(A, B, offset)``), else ``linearisation``."""
     import importlib
 
     module = importlib.import_module(f"lmi.models.{task}")
@@ -74,7 +81,7 @@ def uncertainty(task: str) -> tuple[Linearise, dict[str, tuple[float, float]]]:
         raise ValueError(
             f"task {task!r} declares no uncertain parameters (UNCERTAIN in lmi/models/{task}.py)"
         )
-    return module.linearisation, dict(ranges)
+    return getattr(module, "robust_linearisation", module.linearisation), dict(ranges)
 
 
 def solve_robust(task: str, solver: str = "CLARABEL") -> tuple[Any, dict]:
@@ -98,8 +105,9 @@ def solve_robust(task: str, solver: str = "CLARABEL") -> tuple[Any, dict]:
 
 def verify_robust(envelope: Any, task: str, samples: int = 200, seed: int = 0) -> dict:
     """Check a robust envelope at the nominal model, every vertex of the declared range and
-    ``samples`` random draws from it; the worst Lyapunov rate, or a ``VerificationError``
-    naming the model that breaks it."""
+    ``samples`` random draws from it; the worst Lyapunov rate (and, where the range moves the
+    equilibrium, the least drift-invariance margin), or a ``VerificationError`` naming the model
+    that breaks it."""
     from lmi.models import load_model
     from lmi.verify import VerificationError, verify
 
@@ -107,12 +115,17 @@ def verify_robust(envelope: Any, task: str, samples: int = 200, seed: int = 0) -
     linearise, ranges = uncertainty(task)
     family = [nominal, *vertex_models(nominal, linearise, ranges)]
     family += sample_models(nominal, linearise, ranges, samples, seed)
-    worst = -np.inf
+    worst, drift = -np.inf, np.inf
     for model in family:
         try:
-            worst = max(worst, verify(envelope, model)["lyapunov_rate"])
+            margins = verify(envelope, model)
         except VerificationError as exc:
             raise VerificationError(
                 f"{task} at {model.notes or 'the nominal model'}: {exc}"
             ) from exc
-    return {"models": len(family), "worst_lyapunov_rate": float(worst)}
+        worst = max(worst, margins["lyapunov_rate"])
+        drift = min(drift, margins.get("offset_margin", np.inf))
+    summary = {"models": len(family), "worst_lyapunov_rate": float(worst)}
+    if np.isfinite(drift):
+        summary["least_offset_margin"] = float(drift)
+    return summary

@@ -20,6 +20,7 @@ from __future__ import annotations
 
 import time as _time
 from collections.abc import Sequence
+from typing import NamedTuple
 
 import numpy as np
 
@@ -91,6 +92,8 @@ def _check_shapes(model: LinearModel) -> None:
         expected["state_scale"] = (n,)
     if model.action_scale is not None:
         expected["action_scale"] = (m,)
+    if model.offset is not None:
+        expected["offset"] = (n,)
     for name, shape in expected.items():
         _as_array(name, getattr(model, name), shape)
     for name, scale in (("state_scale", model.state_scale), ("action_scale", model.action_scale)):
@@ -113,6 +116,8 @@ def _check_scalars(model: LinearModel) -> None:
         raise ModelError(f"decay_rate: got {model.decay_rate}, expected >= 0")
     if model.time == "discrete" and model.decay_rate >= 1:
         raise ModelError(f"decay_rate: got {model.decay_rate}, expected < 1 for a discrete model")
+    if model.time != "discrete" and model.offset is not None and np.any(model.offset):
+        raise ModelError("offset: a constant drift is supported for discrete-time models only")
     n_s = len(model.state_rhs)
     if model.safety_rows_count is not None and not 0 <= model.safety_rows_count <= n_s:
         raise ModelError(f"safety_rows_count: got {model.safety_rows_count}, expected 0..{n_s}")
@@ -259,16 +264,22 @@ def _pick_solver(solver: str) -> tuple[str, list[str]]:
     )
 
 
-def _lmi_problem(systems, state_a, action_b, time, decay_rate, lyap_margin, dt):
-    """cvxpy problem in scaled coordinates: one Lyapunov LMI per ``(A, B)`` of ``systems`` (the
-    nominal model, then any vertices of an uncertain range) on the shared ``Q``, ``R``; returns
-    ``(problem, Q, R)``."""
+def _lmi_problem(systems, state_a, action_b, time, decay_rate, lyap_margin, dt, offset_lambda=None):
+    """cvxpy problem in scaled coordinates: one Lyapunov LMI per ``(A, B, offset)`` of
+    ``systems`` (the nominal model, then any vertices of an uncertain range) on the shared
+    ``Q``, ``R``, and for a system with a drift ``offset`` its invariance LMI at the multiplier
+    ``offset_lambda`` (:func:`_drift_constraint`); returns ``(problem, Q, R)``."""
     import cvxpy as cp
 
     n, m = systems[0][1].shape
     Q = cp.Variable((n, n), symmetric=True, name="Q")
     R = cp.Variable((m, n), name="R")
-    cons = [_lyapunov_constraint(A, B, Q, R, time, decay_rate, lyap_margin, dt) for A, B in systems]
+    cons = [
+        _lyapunov_constraint(A, B, Q, R, time, decay_rate, lyap_margin, dt) for A, B, _ in systems
+    ]
+    cons += [
+        _drift_constraint(A, B, w, Q, R, offset_lambda) for A, B, w in systems if w is not None
+    ]
     for a in state_a:
         cons.append(a @ Q @ a <= 1)
     for b in action_b:
@@ -276,6 +287,25 @@ def _lmi_problem(systems, state_a, action_b, time, decay_rate, lyap_margin, dt):
         M = cp.bmat([[np.ones((1, 1)), bR], [bR.T, Q]])
         cons.append(0.5 * (M + M.T) >> 0)
     return cp.Problem(cp.Maximize(cp.log_det(Q)), cons), Q, R
+
+
+def _drift_constraint(A, B, w, Q, R, lam):
+    """``{e'Q^-1 e <= 1}`` invariant under ``e+ = (A + B K) e + w`` (discrete): by the S-lemma
+    with multiplier ``lam``, ``[[lam Q, 0, Y'], [0, 1 - lam, w'], [Y, w, Q]] >= 0``,
+    ``Y = A Q + B R`` (affine in ``(A, B, w)``, so it holds between the vertices too)."""
+    import cvxpy as cp
+
+    n = Q.shape[0]
+    Y = A @ Q + B @ R
+    col = w.reshape(n, 1)
+    M = cp.bmat(
+        [
+            [lam * Q, np.zeros((n, 1)), Y.T],
+            [np.zeros((1, n)), np.full((1, 1), 1.0 - lam), col.T],
+            [Y, col, Q],
+        ]
+    )
+    return 0.5 * (M + M.T) >> 0
 
 
 def _lyapunov_constraint(A, B, Q, R, time, decay_rate, lyap_margin, dt):
@@ -335,6 +365,7 @@ def solve(
     solver_options: dict | None = None,
     verbose: bool = False,
     vertices: Sequence[LinearModel] = (),
+    offset_lambda: float | None = None,
 ) -> tuple[Envelope, dict]:
     """Solve the envelope LMI for ``model`` (A (n, n), B (n, m)) and verify it independently.
 
@@ -346,36 +377,99 @@ def solve(
     overrides them). Returns the :class:`Envelope` and a JSON-able report. Raises
     :class:`ModelError`, :class:`SolverUnavailableError`, :class:`InfeasibleError`,
     :class:`SolveError` or :class:`lmi.verify.VerificationError`.
+
+    A vertex with a drift (``offset``: its equilibrium input is not ``a_star``) adds the
+    invariance LMI of :func:`_drift_constraint` at the S-lemma multiplier ``offset_lambda``;
+    left ``None``, each of ``OFFSET_LAMBDAS`` is tried and the largest verified envelope kept
+    (the report's ``offset_lambda``).
     """
     check_model(model)
     for index, vertex in enumerate(vertices):
         check_vertex(model, vertex, index)
-    used, _ = _pick_solver(solver)
+    options = SolveOptions(solver, lyap_margin, tol, solver_options, verbose)
+    drifts = any(drift_of(m) is not None for m in (model, *vertices))
+    if drifts and offset_lambda is None:
+        return _best_multiplier(model, vertices, options)
+    diagnose = lambda: _vertex_diagnosis(model, vertices, solver, lyap_margin)  # noqa: E731
+    return _solve_fixed(model, vertices, options, offset_lambda, diagnose)
+
+
+class SolveOptions(NamedTuple):
+    """How :func:`solve` runs: the solver's name, the strictness margin, the check's tolerance,
+    extra solver options and verbosity."""
+
+    solver: str
+    lyap_margin: float
+    tol: float
+    solver_options: dict | None
+    verbose: bool
+
+
+def _solve_fixed(model, vertices, options: SolveOptions, offset_lambda, diagnose):
+    """:func:`solve` at one drift multiplier ``offset_lambda`` (unused without drifts);
+    ``diagnose()`` is the message of an infeasible robust LMI."""
+    used, _ = _pick_solver(options.solver)
     ds, du = default_scales(model)
     state_a, action_b = _scaled_rows(model, ds, du)
     systems = [_scaled_system(m, ds, du) for m in (model, *vertices)]
     problem, Qv, Rv = _lmi_problem(
-        systems, state_a, action_b, model.time, model.decay_rate, lyap_margin, model.dt
+        systems,
+        state_a,
+        action_b,
+        model.time,
+        model.decay_rate,
+        options.lyap_margin,
+        model.dt,
+        offset_lambda,
     )
     opts = dict(SCS_OPTIONS) if used == "SCS" else {}
-    opts.update(solver_options or {})
-    wall = _run_solver(problem, used, model.name, verbose, opts)
+    opts.update(options.solver_options or {})
+    wall = _run_solver(problem, used, model.name, options.verbose, opts)
     status = problem.status
-    diagnose = lambda: _vertex_diagnosis(model, vertices, solver, lyap_margin)  # noqa: E731
     if Qv.value is None or Rv.value is None:
         raise _no_solution_error(status, model.name, used, vertices, diagnose)
     envelope = _envelope_from(model, Qv.value, Rv.value, ds, du)
     try:
-        margins = accept_solution(status, envelope, model, tol)
+        margins = accept_solution(status, envelope, model, options.tol)
     except VerificationError as error:
         if not vertices:
             raise
         # An inaccurate answer that fails the check: the shared LMI is (near) infeasible.
         raise InfeasibleError(diagnose()) from error
-    report = _solve_report(problem, envelope, margins, used, wall, (ds, du), lyap_margin, model)
+    scales = (ds, du)
+    report = _solve_report(
+        problem, envelope, margins, used, wall, scales, options.lyap_margin, model
+    )
     if vertices:
-        report["vertices"] = [verify_at_vertex(envelope, v, i, tol) for i, v in enumerate(vertices)]
+        report["vertices"] = [
+            verify_at_vertex(envelope, v, i, options.tol) for i, v in enumerate(vertices)
+        ]
+    if offset_lambda is not None:
+        report["offset_lambda"] = float(offset_lambda)
     return envelope, report
+
+
+# S-lemma multipliers tried for a drift's invariance LMI (V(e+) <= lam V(e) + (1 - lam) on the
+# envelope): close to 1 because the safe loop's slowest modes decay by < 1 % a control step.
+OFFSET_LAMBDAS = (0.98, 0.99, 0.995, 0.998)
+
+
+def _best_multiplier(model, vertices, options: SolveOptions) -> tuple[Envelope, dict]:
+    """:func:`_solve_fixed` at each multiplier of ``OFFSET_LAMBDAS``; the verified envelope of
+    largest ``log det Q``, or an ``InfeasibleError`` naming the vertex that breaks the range."""
+    _pick_solver(options.solver)  # an uninstalled solver is its own error, not infeasibility
+    best = None
+    for lam in OFFSET_LAMBDAS:
+        try:
+            found = _solve_fixed(model, vertices, options, lam, lambda: "infeasible")
+        except (SolveError, VerificationError):  # infeasible, or numerically so, at this lam
+            continue
+        if best is None or found[1]["objective_log_det_Q"] > best[1]["objective_log_det_Q"]:
+            best = found
+    if best is None:
+        why = _vertex_diagnosis(model, vertices, options.solver, options.lyap_margin)
+        raise InfeasibleError(f"{why} (drift multipliers tried: {OFFSET_LAMBDAS})")
+    return best
 
 
 def _solve_report(problem, envelope, margins, used, wall, scales, lyap_margin, model) -> dict:
@@ -408,10 +502,23 @@ def _no_solution_error(status, task: str, used: str, vertices, diagnose) -> Solv
 
 
 def _scaled_system(model: LinearModel, ds: np.ndarray, du: np.ndarray) -> tuple:
-    """``(A_hat, B_hat)`` of ``model`` in the scaled coordinates ``e = Ds e_hat, u = Du u_hat``."""
+    """``(A_hat, B_hat, offset_hat)`` of ``model`` in the scaled coordinates
+    ``e = Ds e_hat, u = Du u_hat`` (``offset_hat`` is ``None`` when the model has no drift)."""
     A = np.asarray(model.A, np.float64)
     B = np.asarray(model.B, np.float64)
-    return A * ds[None, :] / ds[:, None], B * du[None, :] / ds[:, None]
+    w = drift_of(model)
+    return (
+        A * ds[None, :] / ds[:, None],
+        B * du[None, :] / ds[:, None],
+        None if w is None else w / ds,
+    )
+
+
+def drift_of(model: LinearModel) -> np.ndarray | None:
+    """The model's ``offset`` (n,) as float64, or ``None`` when it has none (or all zeros)."""
+    if model.offset is None or not np.any(np.asarray(model.offset)):
+        return None
+    return np.asarray(model.offset, np.float64)
 
 
 def _scaled_rows(model: LinearModel, ds: np.ndarray, du: np.ndarray) -> tuple:
@@ -491,7 +598,10 @@ def verify_at_vertex(envelope: Envelope, vertex: LinearModel, index: int, tol: f
         margins = verify(envelope, vertex, tol=tol)
     except VerificationError as exc:
         raise VerificationError(f"vertex {index} ({vertex.notes or 'no notes'}): {exc}") from exc
-    return {"vertex": index, "notes": vertex.notes, "lyapunov_rate": margins["lyapunov_rate"]}
+    entry = {"vertex": index, "notes": vertex.notes, "lyapunov_rate": margins["lyapunov_rate"]}
+    if "offset_margin" in margins:
+        entry["offset_margin"] = margins["offset_margin"]
+    return entry
 
 
 def _vertex_diagnosis(nominal, vertices, solver: str, lyap_margin: float) -> str:

@@ -41,7 +41,9 @@ def verify(envelope: Envelope, model: LinearModel | None = None, tol: float = 1e
     * continuous: ``max eig(A_cl' P + P A_cl) < 0`` and ``dV/dt <= -2 decay_rate V``;
       discrete: ``max eig(A_cl' P A_cl - (1 - decay_rate) P) < 0``;
     * every state row, normalised to rhs ``shrink * rhs_k``: ``a_k' Q a_k <= 1 + tol``;
-    * every action row, normalised to rhs 1: ``b_j' K Q K' b_j <= 1 + tol``.
+    * every action row, normalised to rhs 1: ``b_j' K Q K' b_j <= 1 + tol``;
+    * a model with a drift ``offset`` (its equilibrium input is not ``a_star``): the envelope
+      stays invariant under it (:func:`offset_invariance`; ``offset_margin`` in the result).
 
     The returned dict holds floats/lists only (JSON-able); ``lyapunov_rate`` is
     ``max dV/dt / V`` (continuous) or ``max V(e+) / V(e)`` (discrete) over ``e != 0``.
@@ -103,7 +105,9 @@ def verify(envelope: Envelope, model: LinearModel | None = None, tol: float = 1e
         if not val <= 1 + tol:
             label = row_label(row, rhs, envelope.action_names)
             raise VerificationError(f"action row {j} ({label}): b'KQK'b = {val:.6g} > 1 + {tol:g}")
+    drift = _drift_margins(envelope, model, A, B, tol)
     return {
+        **drift,
         "tol": tol,
         "p_min_eig": float(p_eigs.min()),
         "p_max_eig": float(p_eigs.max()),
@@ -114,6 +118,17 @@ def verify(envelope: Envelope, model: LinearModel | None = None, tol: float = 1e
         "state_rows": state_vals,
         "action_rows": action_vals,
     }
+
+
+def _drift_margins(envelope: Envelope, model, A: np.ndarray, B: np.ndarray, tol: float) -> dict:
+    """:func:`offset_invariance` of a model with a non-zero ``offset`` (discrete time only),
+    else nothing (``{}``)."""
+    offset = None if model is None else getattr(model, "offset", None)
+    if offset is None or not np.any(np.asarray(offset)):
+        return {}
+    if envelope.time != "discrete":
+        raise VerificationError("offset: a constant drift is checked for discrete models only")
+    return offset_invariance(envelope, A, B, np.asarray(offset, np.float64), tol)
 
 
 def check_matches(envelope: Envelope, model: LinearModel, rtol: float = 1e-9) -> None:
@@ -141,3 +156,47 @@ def check_matches(envelope: Envelope, model: LinearModel, rtol: float = 1e-9) ->
             raise VerificationError(f"{name}: artifact {got:g} != model {want:g}{stale}")
     if envelope.time != model.time:
         raise VerificationError(f"time: artifact {envelope.time!r} != model {model.time!r}{stale}")
+
+
+def offset_invariance(
+    envelope: Envelope, A: np.ndarray, B: np.ndarray, offset: np.ndarray, tol: float = 1e-6
+) -> dict:
+    """Does ``{e'Pe <= 1}`` stay invariant under ``e+ = (A + B K) e + offset`` (discrete time)?
+
+    A plant whose equilibrium input differs from the envelope's ``a_star`` (a quadrotor heavier
+    than the model: its hover thrust is larger) sees the safe loop with a constant drift
+    ``offset`` (n,). With ``Q = L L'`` and ``v = L^-1 e``, the question is whether
+    ``max_{|v| <= 1} |G v + c|^2 <= 1`` for ``G = L^-1 A_cl L``, ``c = L^-1 offset``; by the
+    S-lemma (exact for one quadratic constraint) it holds iff some ``lam`` in [0, 1] makes
+    ``M(lam) = [[lam I - G'G, -G'c], [-c'G, 1 - lam - c'c]]`` positive semidefinite. The least
+    eigenvalue of ``M`` is concave in ``lam``: golden-section search finds its best value.
+
+    Returns ``{"offset_margin": max_lam min eig M(lam), "offset_lambda": that lam}``; raises
+    :class:`VerificationError` when the margin is below ``-tol`` (the drift pushes states out).
+    """
+    L = np.linalg.cholesky(symmetric_inverse(np.asarray(envelope.P, np.float64)))
+    G = np.linalg.solve(L, (A + B @ envelope.K) @ L)
+    c = np.linalg.solve(L, np.asarray(offset, np.float64))
+    GtG, Gtc = G.T @ G, G.T @ c
+    n = G.shape[0]
+
+    def least(lam: float) -> float:
+        M = np.zeros((n + 1, n + 1))
+        M[:n, :n] = lam * np.eye(n) - GtG
+        M[:n, n] = M[n, :n] = -Gtc
+        M[n, n] = 1.0 - lam - c @ c
+        return float(np.linalg.eigvalsh(M)[0])
+
+    low, high = 0.0, 1.0
+    ratio = (np.sqrt(5.0) - 1.0) / 2.0
+    for _ in range(80):
+        a, b = high - ratio * (high - low), low + ratio * (high - low)
+        low, high = (low, b) if least(a) >= least(b) else (a, high)
+    lam = 0.5 * (low + high)
+    margin = least(lam)
+    if not margin >= -tol:
+        raise VerificationError(
+            f"offset invariance: the drift {np.round(offset, 6).tolist()} leaves the envelope "
+            f"(best S-lemma margin {margin:.3g} < -{tol:g})"
+        )
+    return {"offset_margin": margin, "offset_lambda": lam}

@@ -76,6 +76,9 @@ def test_helpers():
     row = {"devices": 2, "padded_seeds": 6, "steps_per_s_per_seed": 100.0}
     peak = {"by_devices": {"2": {"mix_gflops": 100.0}}}
     assert abs(bench.fraction_of_peak(row, 1e8, peak) - 0.6) < 1e-9
+    assert bench.fraction_of_peak(row, 1e8, peak, of="chain") is None
+    peak["by_devices"]["2"]["chain_gflops"] = {"1": 150.0, "3": 200.0}
+    assert abs(bench.fraction_of_peak(row, 1e8, peak, of="chain") - 0.3) < 1e-9
     args = bench.build_parser().parse_args(["--quick"])
     bench.apply_quick(args)
     assert args.chunk_steps % 50 == 0 and args.tasks == "cartpole"

@@ -1,8 +1,9 @@
 """The numpy port of the CBF filter (``autosafe_jax.cbf_numpy``): the 1-D closed form against the
 JAX filter on cart-pole rows; the interior point against cvxpy (Clarabel), against its own dual
-certificate, on instances built around a known optimum, and against qpax; the polish's
-acceptance test; the exact pass-through of safe actions; and an import where jax cannot be
-imported."""
+certificate and on instances built around a known optimum; the polish's acceptance test; the
+JAX filter for more action dimensions (``cbf.filter_qp``, float32) against the float64 port and
+cvxpy, batched with its infeasible flags, and its gradient; the exact pass-through of safe
+actions; and an import where jax cannot be imported."""
 
 from __future__ import annotations
 
@@ -230,8 +231,55 @@ def test_an_instance_where_plain_mehrotra_cycles():
     np.testing.assert_allclose(a[0], a_theta, rtol=0.0, atol=1e-6)
 
 
+JAX_ROWS = 26  # the JAX filter's tests pad every instance to this many rows: one compilation
+
+
+def padded(G, r):
+    """``G`` and ``r`` with zero rows (``0 a <= 1``, never active) up to ``JAX_ROWS`` rows."""
+    pad = JAX_ROWS - len(r)
+    return np.concatenate([G, np.zeros((pad, G.shape[1]))]), np.concatenate([r, np.ones(pad)])
+
+
+def jax_instances(m, count, seed):
+    """Float32-rounded instances for the JAX filter: random feasible, random, conflicting (the
+    hard QP infeasible) and built around a known optimum (degenerate faces, tiny rows)."""
+    rng = np.random.default_rng(seed)
+    for i in range(count):
+        if i % 4 == 3:
+            a_theta, G, r, low, high, *_ = known_optimum(rng, m, int(rng.integers(1, 25)))
+            kind = "known"
+        else:
+            kind = KINDS[i % 4]
+            a_theta, G, r, low, high = random_problem(rng, m, kind)
+        yield kind, tuple(f32(z) for z in (a_theta, *padded(G, r), low, high))
+
+
+# The JAX filter is float32: against the float64 optimum of the same (float32-rounded) instance
+# we measured at most 2.2e-5 of the action range over 900 instances (m = 2, 4, 6).
+JAX_ACTION_TOL = 5e-5
+
+
+@pytest.mark.parametrize("m", [2, 4, 6])
+def test_the_jax_filter_matches_the_float64_port_and_cvxpy(m):
+    jax_filter, kinds = jax.jit(cbf.filter_qp), set()
+    for i, (kind, (a_theta, G, r, low, high)) in enumerate(jax_instances(m, 60, 300 + m)):
+        action = np.asarray(
+            jax_filter(*(jnp.asarray(z, jnp.float32) for z in (a_theta, G, r, low, high)))
+        )
+        ref = cbf_numpy.solve_penalised(a_theta[None], G, r[None], low, high)[0][0]
+        span = np.max(high - low)
+        assert np.max(np.abs(action - ref)) <= JAX_ACTION_TOL * span, (kind, i)
+        value, ref_value = objective(f32(action), a_theta, G, r), objective(ref, a_theta, G, r)
+        assert abs(value - ref_value) <= 1e-4 * (1.0 + ref_value), (kind, i)
+        assert value >= ref_value - 1e-9 * (1.0 + ref_value)  # the port is optimal
+        if i % 3 == 0:  # and the optimum itself, by Clarabel
+            assert abs(cvxpy_filter(a_theta, G, r, low, high)[1] - value) <= 1e-4 * (1.0 + value)
+        kinds.add(kind)
+    assert kinds == {"feasible", "random", "conflicting", "known"}
+
+
 @pytest.mark.parametrize(("m", "p"), [(2, 6), (4, 24)])
-def test_interior_point_matches_the_qpax_filter(m, p):
+def test_the_batched_jax_filter_and_its_flags_match_the_port(m, p):
     rng = np.random.default_rng(7 * m + p)
     low, high = -np.ones(m), np.ones(m)
     G = f32(rng.normal(size=(p, m)))
@@ -241,10 +289,21 @@ def test_interior_point_matches_the_qpax_filter(m, p):
     action, flags = cbf_numpy.cbf_filter_numpy(a_theta, e, G, r0, R, low, high)
     inputs = (jnp.asarray(z, jnp.float32) for z in (a_theta, e, G, r0, R, low, high))
     ref, ref_flags = jax.jit(cbf.cbf_filter)(*inputs)
-    assert np.max(np.abs(action - np.asarray(ref))) <= 1e-3 * 2.0
+    assert np.max(np.abs(action - np.asarray(ref))) <= JAX_ACTION_TOL * 2.0
     near = np.abs(violation(action, G, r0 + e @ R.T) - cbf.INFEASIBLE_TOL) <= 1e-4
     np.testing.assert_array_equal(flags[~near], np.asarray(ref_flags)[~near])
     assert 0.0 < np.mean(flags) < 1.0
+
+
+def test_the_jax_filter_gradient_is_that_of_the_optimum():
+    """d action / d a_theta of the JAX filter against central differences of the float64
+    port (the face's projection: 0 on bound coordinates, the kink rows' null space)."""
+    jacobian, step = jax.jit(jax.jacobian(cbf.filter_qp)), 1e-6
+    for _, (a_theta, G, r, low, high) in jax_instances(4, 24, 11):
+        J = np.asarray(jacobian(*(jnp.asarray(z, jnp.float32) for z in (a_theta, G, r, low, high))))
+        shifts = a_theta + step * np.concatenate([np.eye(4), -np.eye(4)])
+        moved = cbf_numpy.solve_penalised(shifts, G, np.broadcast_to(r, (8, len(r))), low, high)[0]
+        np.testing.assert_allclose(J, (moved[:4] - moved[4:]).T / (2 * step), atol=1e-4)
 
 
 @pytest.mark.parametrize("m", [1, 3])

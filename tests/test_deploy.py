@@ -135,36 +135,49 @@ def test_a_trained_run_exports_and_runs_where_jax_cannot_be_imported(tmp_path):
     assert shape == "(1,)" and 0.0 < float(lam) <= 1.0 and jax_loaded == "None"
 
 
-def test_the_quadrotor_cbf_exports_to_numpy_not_onnx_and_a_missing_run_is_an_error(
-    tmp_path, capsys
-):
-    config = smoke_config("quadrotor", "cbf", hidden=(16, 16))
+def cbf_objective(a, a_theta, G, r) -> np.ndarray:
+    """The CBF filter's penalised objective in float64; a, a_theta (B, m), r (B, p) -> (B,)."""
+    slack = np.maximum(a @ G.T - r, 0.0).sum(-1)
+    return 0.5 * np.sum((a - a_theta) ** 2, -1) + 100.0 * slack
+
+
+@pytest.mark.parametrize("task", ["quadrotor", "quadruped"])
+def test_the_multi_d_cbf_policy_exports_to_onnx_and_numpy(tmp_path, task):
+    """The CBF filter with 4-D (quadrotor, 24 rows) and 6-D (quadruped, 18 rows) actions: the
+    ONNX policy runs the JAX filter itself; the numpy policy the float64 port."""
+    config = smoke_config(task, "cbf", hidden=(16, 16))
     fn, env, constants = make_policy(config)
-    actor = Actor(hidden=(16, 16), action_size=4)
+    actor = Actor(hidden=(16, 16), action_size=int(env.action_size))
     params = actor.init(jax.random.PRNGKey(0), jnp.zeros(int(env.observation_size)))
-    with pytest.raises(ValueError, match="no ONNX export.*--format npz"):
-        export_onnx(config, params)
+    params = jax.tree.map(lambda x: 3.0 * x, params)  # actions across the box
+    (tmp_path / "policy.onnx").write_bytes(export_onnx(config, params))
     np.savez(tmp_path / "policy.npz", **export_arrays(config, params))
-    obs, e = probe_states(env, np.asarray(constants.P), 200)
+    obs, e = probe_states(env, np.asarray(constants.P), 10_000)
     action, extras = jax.jit(fn, static_argnums=4)(params, obs, e, jax.random.PRNGKey(0), True)
-    got, _ = NumpyPolicy(tmp_path / "policy.npz")(obs, e)
-    # The JAX policy's filter is qpax's float32 interior point (50 iterations), the port an
-    # exact float64 solver: they agree on most states, and where they do not, the port's action
-    # is the better solution of the filter's problem (never a worse objective).
+    action, a_theta = np.asarray(action), np.asarray(extras["a_theta"], np.float64)
     span = float(np.max(np.asarray(constants.high - constants.low)))
-    close = np.all(np.abs(got - np.asarray(action)) <= 2e-3 * span, axis=-1)
-    assert np.mean(close) > 0.9
-    a_theta = np.asarray(extras["a_theta"], np.float64)
+    onnx_action, _ = OnnxPolicy(tmp_path / "policy.onnx")(obs, e)
+    np.testing.assert_allclose(onnx_action, action, rtol=0.0, atol=1e-5 * span)
+    numpy_action, _ = NumpyPolicy(tmp_path / "policy.npz")(obs, e)
     G, r0, R = (
         np.asarray(x, np.float64) for x in (constants.cbf_G, constants.cbf_r0, constants.cbf_R)
     )
     r = r0 + e.astype(np.float64) @ R.T
+    # Float32 against the float64 optimum: we measured 1 of the quadrotor's 10^4 states beyond
+    # 1e-5 of the range (2.6e-5) and none of the quadruped's. The objective is never worse than
+    # the optimum's by more than its change over one float32 rounding of the action (its slope
+    # reaches rho |G| = 8e3 on the quadrotor's largest rows; we measured at most 0.14 of that).
+    off = np.max(np.abs(numpy_action - action), axis=-1) > 1e-5 * span
+    assert np.sum(off) <= 3, np.flatnonzero(off)
+    np.testing.assert_allclose(numpy_action, action, rtol=0.0, atol=1e-4 * span)
+    value, optimum = (cbf_objective(a, a_theta, G, r) for a in (action, numpy_action))
+    slope = np.linalg.norm(numpy_action - a_theta, axis=-1) + 100.0 * np.abs(G).sum()
+    bound = np.max(np.abs(np.concatenate([constants.low, constants.high])))
+    assert np.all(value <= optimum + slope * np.finfo(np.float32).eps * bound)
+    assert np.all(optimum <= value + 1e-9 * (1.0 + optimum))
+    assert np.mean(np.abs(numpy_action - a_theta).max(-1) > 1e-3 * span) > 0.01  # it acted
 
-    def objective(a: np.ndarray) -> np.ndarray:
-        slack = np.maximum(a @ G.T - r, 0.0).sum(-1)
-        return 0.5 * np.sum((a - a_theta) ** 2, -1) + 100.0 * slack
 
-    assert np.all(objective(got) <= objective(np.asarray(action, np.float64)) + 1e-4)
-    assert np.mean(np.abs(got - a_theta).max(-1) > 1e-3) > 0.05  # the filter acted
+def test_exporting_a_missing_run_is_an_error(tmp_path, capsys):
     assert main(["export", str(tmp_path / "nothing"), "--out", str(tmp_path / "out")]) == 1
     assert "is not a run directory" in capsys.readouterr().err

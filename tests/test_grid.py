@@ -134,6 +134,17 @@ def test_programs_hold_at_most_the_runs_per_device_that_measured_fastest():
     assert split_by_capacity([3, 3, 3], seeds, 10) == [[3, 3, 3]]
 
 
+def test_the_sweeps_runs_per_device_is_capped_on_cpu_only_and_checked():
+    from autosafe_jax.grid import RUNS_PER_DEVICE
+    from experiments.sweep import build_parser, runs_per_device
+
+    assert runs_per_device(None, "cpu") == RUNS_PER_DEVICE
+    assert runs_per_device(None, "gpu") > 1000 and runs_per_device(3, "gpu") == 3
+    with pytest.raises(SystemExit, match="--runs-per-device 0: expected a positive count"):
+        runs_per_device(0, "cpu")
+    assert build_parser().parse_args(["--task", "cartpole"]).runs_per_device is None
+
+
 def test_grid_pads_only_to_the_device_count_and_keeps_seeds():
     configs = _configs(("sac", "autosafe", "simplex"))
     parallel = GridParallel(configs)

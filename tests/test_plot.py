@@ -63,6 +63,32 @@ def test_plot_orders_methods_by_registry_and_raises_without_results(tmp_path):
         ]
         (run / "metrics.jsonl").write_text("".join(json.dumps(r) + "\n" for r in rows))
     (tmp_path / "cartpole" / "unfinished").mkdir()
+    variant = tmp_path / "cartpole" / "autosafe@x_goal=0.2"  # an E.6 run: not a Figure 4 line
+    variant.mkdir()
+    (variant / "metrics.jsonl").write_text(
+        (tmp_path / "cartpole" / "sac" / "metrics.jsonl").read_text()
+    )
     assert methods_with_results(tmp_path / "cartpole") == ["sac", "simplex", "my-variant"]
     target = plot_task("cartpole", tmp_path, tmp_path / "fig.png")
     assert target.stat().st_size > 10_000
+
+
+def test_publish_copies_variant_runs_but_tables_only_the_methods(tmp_path):
+    from experiments.publish import publish_task, summary_kind
+
+    rows = [
+        {"chunk": c, "seed": s, "seed_index": s, "step": 1000 * (c + 1), "eval_return": 10.0 * c}
+        | {"train_violations": c, "lam_mean": 0.0, "T_mean": 0.0}
+        for c in range(2)
+        for s in range(2)
+    ]
+    for name in ("autosafe", "autosafe@x_goal=0.2"):
+        run = tmp_path / "runs" / "cartpole" / name
+        run.mkdir(parents=True)
+        (run / "metrics.jsonl").write_text("".join(json.dumps(r) + "\n" for r in rows))
+    docs = tmp_path / "docs"
+    published = publish_task("cartpole", tmp_path / "runs", docs)
+    assert published == {"autosafe": False, "autosafe@x_goal=0.2": False}
+    assert (docs / "cartpole" / "autosafe@x_goal=0.2" / "metrics.jsonl").exists()
+    table = summary_kind(docs / "cartpole")
+    assert "x_goal" not in table and table.count("AutoSafe") == 1

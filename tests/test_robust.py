@@ -176,8 +176,8 @@ def test_the_cli_solves_and_verifies_a_robust_artifact_beside_the_nominal_one(tm
     ]
     assert main(["verify", "cartpole", "--robust", "--dir", str(tmp_path)]) == 0
     assert "cartpole-robust: verified at 217 models of the range" in capsys.readouterr().out
-    assert main(["solve", "quadrotor", "--robust", "--out", str(tmp_path)]) == 1
-    assert "task 'quadrotor' declares no uncertain parameters" in capsys.readouterr().err
+    assert main(["solve", "quadruped", "--robust", "--out", str(tmp_path)]) == 1
+    assert "task 'quadruped' declares no uncertain parameters" in capsys.readouterr().err
 
 
 def test_the_committed_robust_artifact_is_the_verified_one_and_holds_over_the_range():
@@ -251,5 +251,138 @@ def test_a_run_can_freeze_the_robust_envelope_in_instead_of_the_nominal_one():
     robust = build_task(paper_config("cartpole", "autosafe", robust_envelope=True)).constants
     np.testing.assert_allclose(np.asarray(robust.P), load_envelope("cartpole-robust").P, rtol=1e-6)
     assert not np.allclose(np.asarray(robust.P), np.asarray(nominal.P))
-    with pytest.raises(FileNotFoundError, match="run `python -m lmi solve quadrotor --robust`"):
-        build_task(paper_config("quadrotor", "autosafe", robust_envelope=True))
+    with pytest.raises(FileNotFoundError, match="run `python -m lmi solve quadruped --robust`"):
+        build_task(paper_config("quadruped", "autosafe", robust_envelope=True))
+
+
+def toy_with_drift(drift: float):
+    """The double integrator at gain 1, discretised at 0.05 s, with a constant drift on v."""
+    from lmi.models.quadrotor import discretise
+
+    model = double_integrator(1.0)
+    A, B = discretise(model.A, model.B, model.dt)
+    return dataclasses.replace(
+        model, A=A, B=B, time="discrete", offset=np.array([0.0, drift * model.dt])
+    )
+
+
+def test_an_envelope_invariant_under_a_drift_is_found_and_checked_independently():
+    from lmi.verify import offset_invariance
+
+    nominal = toy_with_drift(0.0)
+    plain, _ = solve(nominal)
+    robust, report = solve(nominal, vertices=[toy_with_drift(-0.3), toy_with_drift(0.3)])
+    assert report["offset_lambda"] in (0.98, 0.99, 0.995, 0.998)
+    assert all(v["offset_margin"] >= 0 for v in report["vertices"])
+    sinking = toy_with_drift(-0.3)
+    assert offset_invariance(robust, sinking.A, sinking.B, sinking.offset)["offset_margin"] >= 0
+    with pytest.raises(VerificationError, match="offset invariance: the drift"):
+        verify(plain, sinking)  # the nominal gain lets the drift push states out
+    with pytest.raises(InfeasibleError, match="vertex 0 \\(gain=1\\) has none alone"):
+        solve(nominal, vertices=[toy_with_drift(-5.0)])  # more drift than |u| <= 1 can hold
+
+
+def test_the_quadrotor_robust_artifact_holds_over_its_mass_and_inertia_range():
+    from lmi.envelope import load_envelope, load_report
+    from lmi.models import quadrotor as quadrotor_model
+    from lmi.robust import verify_robust
+    from lmi.verify import offset_invariance
+
+    robust = load_envelope("quadrotor-robust")
+    report = load_report("quadrotor-robust")
+    assert report["uncertain"] == {k: list(v) for k, v in quadrotor_model.UNCERTAIN.items()}
+    summary = verify_robust(robust, "quadrotor", samples=50)
+    assert summary["worst_lyapunov_rate"] < 1 and summary["least_offset_margin"] >= 0
+    # Robustness costs ~10 % of the volume; every half-extent still reaches the shrunk limits.
+    nominal = load_report("quadrotor")
+    assert report["objective_log_det_Q"] < nominal["objective_log_det_Q"] - 0.1
+    for name, extent in nominal["half_extent"].items():
+        assert report["half_extent"][name] == pytest.approx(extent, rel=1e-6)
+    plain = load_envelope("quadrotor")
+    with pytest.raises(VerificationError, match="quadrotor at mass="):
+        verify_robust(plain, "quadrotor", samples=0)
+    heavy = quadrotor_model.robust_linearisation(mass=0.0345)
+    with pytest.raises(VerificationError, match="offset invariance: the drift"):
+        offset_invariance(plain, *heavy)  # the nominal gain lets the heavy vehicle sink out
+    assert offset_invariance(robust, *heavy)["offset_margin"] >= 0
+
+
+def envelope_starts(envelope, count: int, seed: int) -> np.ndarray:
+    """(count, n) starts in the envelope: every state row's touching point on the boundary,
+    then random boundary points, then random interior points."""
+    Q = envelope.Q
+    rows = np.asarray(envelope.state_rows)
+    touch = (Q @ rows.T / np.sqrt(np.einsum("ki,ij,kj->k", rows, Q, rows))).T
+    rng = np.random.default_rng(seed)
+    rest, n = count - touch.shape[0], Q.shape[0]
+    z = rng.normal(size=(rest, n))
+    z /= np.linalg.norm(z, axis=1, keepdims=True)
+    radius = np.ones(rest)
+    radius[rest // 2 :] = rng.uniform(size=rest - rest // 2) ** (1.0 / n)
+    starts = np.concatenate([touch, (z * radius[:, None]) @ np.linalg.cholesky(Q).T])
+    return starts.astype(np.float32)
+
+
+def quadrotor_plants(count: int, seed: int) -> list:
+    """The 16 corners of the quadrotor's declared range, then ``count`` uniform draws."""
+    import itertools
+
+    from lmi.models import quadrotor as quadrotor_model
+
+    ranges = quadrotor_model.UNCERTAIN
+    rng = np.random.default_rng(seed)
+    plants = [dict(zip(ranges, c, strict=True)) for c in itertools.product(*ranges.values())]
+    plants += [{k: rng.uniform(*r) for k, r in ranges.items()} for _ in range(count)]
+    return plants
+
+
+def quadrotor_closed_loops(envelope, plants, starts, steps: int = 1000):
+    """``a = clip(K e + a*, 0, f_max)`` from each start (k, 12) on each plant for ``steps``
+    steps: per plant and start, (violated, lowest z, largest e'Pe)."""
+    import jax
+    import jax.numpy as jnp
+
+    import envs_mjx
+
+    env = envs_mjx.make("quadrotor")
+    params = jax.tree.map(
+        lambda *x: jnp.stack(x),
+        *[env.params.replace(**{k: jnp.float32(v) for k, v in p.items()}) for p in plants],
+    )
+    gain, weight = jnp.asarray(envelope.K, jnp.float32), jnp.asarray(envelope.P, jnp.float32)
+    a_star, s_star = jnp.asarray(envelope.a_star, jnp.float32), jnp.asarray(env.s_star)
+
+    def rollout(plant, e0):
+        state = env.reset(jax.random.key(0)).replace(pipeline_state=e0 + s_star)
+
+        def body(state, _):
+            action = jnp.clip(gain @ state.safety_state + a_star, 0.0, plant.f_max)
+            state = env.step(state, action, plant)
+            e = state.safety_state
+            return state, (state.violation, state.pipeline_state[2], e @ weight @ e)
+
+        _, (violated, z, risk) = jax.lax.scan(body, state, None, length=steps)
+        return jnp.max(violated), jnp.min(z), jnp.max(risk)
+
+    run = jax.vmap(lambda p: jax.vmap(lambda e: rollout(p, e))(starts))
+    return jax.device_get(jax.jit(run)(params))
+
+
+def test_the_quadrotor_robust_envelope_keeps_every_vehicle_of_the_range_safe():
+    """The certificate on the nonlinear plant: from 48 starts in the robust envelope (every
+    row's touching point, random boundary and interior points), 1000 steps on the 16 corners of
+    the mass/inertia range and 16 random draws: no violation. The heavy vehicles sink to their
+    drifted equilibrium low in the envelope but stay above the floor. The nominal envelope,
+    from its own boundary, crashes the heaviest one into the floor."""
+    from lmi.envelope import load_envelope
+
+    robust = load_envelope("quadrotor-robust")
+    plants = quadrotor_plants(16, seed=0)
+    starts = envelope_starts(robust, 48, seed=5)
+    violated, lowest, risk = quadrotor_closed_loops(robust, plants, starts)
+    assert violated.sum() == 0, f"{int(violated.sum())} closed loops violated"
+    assert lowest.min() > 0.0 and risk.max() < 1.6
+    nominal = load_envelope("quadrotor")
+    heavy = [p for p in plants[:16] if p["mass"] == max(q["mass"] for q in plants)][:1]
+    starts = envelope_starts(nominal, 48, seed=5)
+    assert quadrotor_closed_loops(nominal, heavy, starts)[0].sum() > 0

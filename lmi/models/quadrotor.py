@@ -65,6 +65,19 @@ SHRINK = 0.9
 # V(e+) <= (1 - DECAY_RATE) V(e) a control step: a guaranteed decay of V of about 10 %/s.
 DECAY_RATE = 0.002
 
+# The range a robust envelope is certified over (lmi.robust): the cf2x's mass from its URDF's
+# 27 g up to 34.5 g (DESIGN.md section 4: a heavier battery, guards or a deck), and each principal
+# inertia from its nominal value up to ~1.28x (the mass ratio: the added mass no closer to the
+# axes than the vehicle's own). The motors are the same, so f_max stays 0.149 N. A heavier
+# vehicle hovers on more than the envelope's a* = 27 g * g / 4: robust_linearisation gives the
+# drift that leaves, and the robust envelope is invariant under it at every corner.
+UNCERTAIN = {
+    "mass": (MASS, 0.0345),
+    "ixx": (IXX, 1.8e-5),
+    "iyy": (IYY, 1.8e-5),
+    "izz": (IZZ, 2.8e-5),
+}
+
 STATE_NAMES = ("x", "y", "z", "roll", "pitch", "yaw", "vx", "vy", "vz", "p", "q", "r")
 ACTION_NAMES = ("f1", "f2", "f3", "f4")
 SAFETY_ROWS = 10  # 6 position rows + 4 attitude rows
@@ -82,8 +95,11 @@ def mixer() -> np.ndarray:
     )
 
 
-def linearisation() -> tuple[np.ndarray, np.ndarray]:
-    """Continuous-time Jacobians at hover, ``(A (12, 12), B (12, 4))``.
+def linearisation(
+    mass: float = MASS, ixx: float = IXX, iyy: float = IYY, izz: float = IZZ
+) -> tuple[np.ndarray, np.ndarray]:
+    """Continuous-time Jacobians at hover, ``(A (12, 12), B (12, 4))``, of a vehicle of ``mass``
+    (kg) and principal inertias ``ixx``, ``iyy``, ``izz`` (kg m^2; the model's by default).
 
     Small-angle thrust direction ``R e3 ~ (pitch, -roll, 1)`` gives ``dvx = g pitch``,
     ``dvy = -g roll``, ``dvz = sum(u) / m``; the gyroscopic term of Euler's equations is quadratic
@@ -95,9 +111,23 @@ def linearisation() -> tuple[np.ndarray, np.ndarray]:
     A[6, 4] = GRAVITY
     A[7, 3] = -GRAVITY
     B = np.zeros((12, 4))
-    B[8, :] = 1.0 / MASS
-    B[9:12, :] = mixer() / np.array([IXX, IYY, IZZ])[:, None]
+    B[8, :] = 1.0 / mass
+    B[9:12, :] = mixer() / np.array([ixx, iyy, izz])[:, None]
     return A, B
+
+
+def robust_linearisation(
+    mass: float = MASS, ixx: float = IXX, iyy: float = IYY, izz: float = IZZ
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The model of a vehicle of other mass and inertia as the envelope sees it:
+    ``(A_d (12, 12), B_d (12, 4), offset (12,))``, the zero-order-hold discretisation of
+    :func:`linearisation` and the drift a step of the envelope's hover thrust ``a* = MASS g / 4``
+    leaves on it, ``offset = B_d (a*_plant - a*)`` with ``a*_plant = mass g / 4`` (a heavier
+    vehicle sinks: vertical acceleration ``g (MASS / mass - 1)``). ``A_d``, ``B_d`` and ``offset``
+    are affine in ``1 / mass`` and ``1 / I``, so the corners of the box cover it."""
+    A_d, B_d = discretise(*linearisation(mass, ixx, iyy, izz))
+    offset = B_d @ np.full(4, (MASS - mass) * GRAVITY / 4.0)
+    return A_d, B_d, offset
 
 
 def discretise(A: np.ndarray, B: np.ndarray, dt: float = DT) -> tuple[np.ndarray, np.ndarray]:
