@@ -955,23 +955,7 @@ def run_sections(args: argparse.Namespace) -> dict[str, Any]:
             cache[tag] = measure(spec, args.devices)
         return cache[tag]
 
-    if "flops" in sections:
-        log("FLOPs of one update (XLA cost analysis)")
-        result["flops"] = measure(
-            dict(kind="flops", task="cartpole", method=args.method, update_reps=args.update_reps), 1
-        )
-    if "peak" in sections:
-        log("matmul peak at the update's shapes")
-        spec = dict(kind="peak", matmul_reps=args.matmul_reps, chain_reps=args.chain_reps)
-        result["peak"] = measure(dict(spec, chain_runs=parse_ints(args.chain_runs)), args.devices)
-    if "profile" in sections:
-        log("per-op profile of one update")
-        spec = dict(kind="profile", task="cartpole", method=args.method)
-        result["profile"] = measure(dict(spec, update_reps=args.profile_reps), 1)
-        log(format_profile(result["profile"]))
-        log("two cuts tried against the shipped update, side by side")
-        spec = dict(spec, kind="alternatives", update_reps=args.profile_reps)
-        result["profile"]["alternatives"] = measure(spec, 1)
+    result.update(update_sections(args, sections))
     cartpole_buffer = 1000 if args.quick else None
     if "headline" in sections:
         result["headline"] = [train(s, cartpole_buffer) for s in parse_ints(args.seeds)]
@@ -991,6 +975,29 @@ def run_sections(args: argparse.Namespace) -> dict[str, Any]:
         spec = dict(kind="latency", task="cartpole", method="autosafe", calls=args.latency_calls)
         result["deploy"] = measure(spec, 1)
     return result
+
+
+def update_sections(args: argparse.Namespace, sections: list[str]) -> dict[str, Any]:
+    """The sections about one update: ``flops``, ``peak`` (single products and the layer
+    chain) and ``profile`` (per-op profile, with the two cuts tried timed beside it)."""
+    out: dict[str, Any] = {}
+    if "flops" in sections:
+        log("FLOPs of one update (XLA cost analysis)")
+        spec = dict(kind="flops", task="cartpole", method=args.method)
+        out["flops"] = measure(dict(spec, update_reps=args.update_reps), 1)
+    if "peak" in sections:
+        log("matmul peak at the update's shapes")
+        spec = dict(kind="peak", matmul_reps=args.matmul_reps, chain_reps=args.chain_reps)
+        out["peak"] = measure(dict(spec, chain_runs=parse_ints(args.chain_runs)), args.devices)
+    if "profile" in sections:
+        log("per-op profile of one update")
+        spec = dict(kind="profile", task="cartpole", method=args.method)
+        out["profile"] = measure(dict(spec, update_reps=args.profile_reps), 1)
+        log(format_profile(out["profile"]))
+        log("two cuts tried against the shipped update, side by side")
+        spec = dict(spec, kind="alternatives", update_reps=args.profile_reps)
+        out["profile"]["alternatives"] = measure(spec, 1)
+    return out
 
 
 def quadruped_section(args: argparse.Namespace, train: Callable[..., dict]) -> dict[str, Any]:
@@ -1073,6 +1080,7 @@ def merged(result: dict[str, Any], out: Path, args: argparse.Namespace) -> dict[
 
 
 def main(argv: list[str] | None = None) -> None:
+    """Entry point: a worker (``--worker``) or the sections asked for, printed and written."""
     args = build_parser().parse_args(argv)
     if args.worker:
         run_worker(json.loads(args.worker))

@@ -346,6 +346,7 @@ def run_all(args: argparse.Namespace, out: Path, device: dict[str, Any]) -> dict
 
 
 def main(argv: list[str] | None = None) -> None:
+    """Entry point: measure the grids (or the smoke sizes), print them and write the JSON."""
     args = build_parser().parse_args(argv)
     if args.worker:
         spec = json.loads(args.worker)

@@ -188,6 +188,7 @@ def budget(rows: list[dict]) -> tuple[int, int] | None:
 
 
 def table(header: list[str], rows: list[list[str]]) -> str:
+    """A Markdown table of ``header`` and ``rows`` (strings), ending with a newline."""
     lines = ["| " + " | ".join(header) + " |", "|" + " --- |" * len(header)]
     return "\n".join(lines + ["| " + " | ".join(row) + " |" for row in rows]) + "\n"
 

@@ -111,6 +111,11 @@ def add_run_options(parser: argparse.ArgumentParser) -> None:
         "quadrotor, uniform elsewhere)",
     )
     parser.add_argument("--seed", type=int, default=0, help="base seed (seed i = base + i)")
+    add_variant_options(parser)
+
+
+def add_variant_options(parser: argparse.ArgumentParser) -> None:
+    """The options that make a variant of the runs (environment, plant, any config field)."""
     parser.add_argument(
         "--env",
         dest="env_settings",

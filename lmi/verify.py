@@ -51,6 +51,28 @@ def verify(envelope: Envelope, model: LinearModel | None = None, tol: float = 1e
     P = np.asarray(envelope.P, np.float64)
     K = np.asarray(envelope.K, np.float64)
     A, B = _system(envelope, model)
+    P, p_eigs = _checked_p(P)
+    Q = symmetric_inverse(P)
+    lyap_max, rate = _checked_lyapunov(envelope, A + B @ K, P, tol)
+    state_vals, action_vals = _checked_rows(envelope, K, Q, tol)
+    drift = _drift_margins(envelope, model, A, B, tol)
+    return {
+        **drift,
+        "tol": tol,
+        "p_min_eig": float(p_eigs.min()),
+        "p_max_eig": float(p_eigs.max()),
+        "lyapunov_max_eig": lyap_max,
+        "lyapunov_rate": rate,
+        "state_rows_max": max(state_vals, default=0.0),
+        "action_rows_max": max(action_vals, default=0.0),
+        "state_rows": state_vals,
+        "action_rows": action_vals,
+    }
+
+
+def _checked_p(P: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """P (n, n) symmetrised and its eigenvalues; ``VerificationError`` unless it is symmetric
+    and positive definite."""
     asym = float(np.max(np.abs(P - P.T)))
     if asym > 1e-9 * max(1.0, float(np.max(np.abs(P)))):
         raise VerificationError(f"P symmetric: max |P - P'| = {asym:.3g}")
@@ -58,8 +80,14 @@ def verify(envelope: Envelope, model: LinearModel | None = None, tol: float = 1e
     p_eigs = np.linalg.eigvalsh(P)
     if not p_eigs.min() > 0:
         raise VerificationError(f"P positive definite: min eigenvalue {p_eigs.min():.6g} <= 0")
-    Q = symmetric_inverse(P)
-    A_cl = A + B @ K
+    return P, p_eigs
+
+
+def _checked_lyapunov(
+    envelope: Envelope, A_cl: np.ndarray, P: np.ndarray, tol: float
+) -> tuple[float, float]:
+    """(max eigenvalue of the Lyapunov matrix, the rate of ``verify``'s docstring) of the closed
+    loop A_cl (n, n); ``VerificationError`` unless V decreases (at the decay rate)."""
     alpha = float(envelope.decay_rate)
     if envelope.time == "continuous":
         M = A_cl.T @ P + P @ A_cl
@@ -73,7 +101,8 @@ def verify(envelope: Envelope, model: LinearModel | None = None, tol: float = 1e
             raise VerificationError(
                 f"decay rate: max (dV/dt)/V = {rate:.6g} > -2*decay_rate = {-2 * alpha:.6g}"
             )
-    elif envelope.time == "discrete":
+        return lyap_max, rate
+    if envelope.time == "discrete":
         M = A_cl.T @ P @ A_cl - (1 - alpha) * P
         lyap_max = float(np.linalg.eigvalsh(0.5 * (M + M.T)).max())
         rate = _generalized_max_eig(A_cl.T @ P @ A_cl, P)
@@ -82,9 +111,15 @@ def verify(envelope: Envelope, model: LinearModel | None = None, tol: float = 1e
                 f"Lyapunov decrease: max eig(A_cl'P A_cl - (1 - {alpha:g}) P) = {lyap_max:.6g} "
                 "is not < 0"
             )
-    else:
-        raise VerificationError(f"unknown time {envelope.time!r}")
+        return lyap_max, rate
+    raise VerificationError(f"unknown time {envelope.time!r}")
 
+
+def _checked_rows(
+    envelope: Envelope, K: np.ndarray, Q: np.ndarray, tol: float
+) -> tuple[list[float], list[float]]:
+    """Each state row's ``a'Qa`` and each action row's ``b'KQK'b`` (normalised rows);
+    ``VerificationError`` naming the first above ``1 + tol``."""
     state_vals = []
     for k, (row, rhs) in enumerate(zip(envelope.state_rows, envelope.state_rhs, strict=True)):
         a = row / (envelope.shrink * rhs)
@@ -105,19 +140,7 @@ def verify(envelope: Envelope, model: LinearModel | None = None, tol: float = 1e
         if not val <= 1 + tol:
             label = row_label(row, rhs, envelope.action_names)
             raise VerificationError(f"action row {j} ({label}): b'KQK'b = {val:.6g} > 1 + {tol:g}")
-    drift = _drift_margins(envelope, model, A, B, tol)
-    return {
-        **drift,
-        "tol": tol,
-        "p_min_eig": float(p_eigs.min()),
-        "p_max_eig": float(p_eigs.max()),
-        "lyapunov_max_eig": lyap_max,
-        "lyapunov_rate": rate,
-        "state_rows_max": max(state_vals, default=0.0),
-        "action_rows_max": max(action_vals, default=0.0),
-        "state_rows": state_vals,
-        "action_rows": action_vals,
-    }
+    return state_vals, action_vals
 
 
 def _drift_margins(envelope: Envelope, model, A: np.ndarray, B: np.ndarray, tol: float) -> dict:
