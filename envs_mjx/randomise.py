@@ -1,6 +1,7 @@
 """Plants drawn per episode from a task's declared uncertain range (domain randomisation).
 
-    env = RandomisedPlant(envs_mjx.make("cartpole"), declared_ranges("cartpole"))
+    base = envs_mjx.make("cartpole")
+    env = RandomisedPlant(base, declared_ranges(base))
     state = env.reset(key)        # the episode's plant is drawn from key, kept in state.info
     state = env.step(state, a)    # steps with that episode's plant
 

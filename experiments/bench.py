@@ -257,17 +257,18 @@ def sweep_programs(
     return [[methods[i] for i in p] for p in group_runs(configs, nowhere, devices)]
 
 
+def sweep_rate(rows: list[dict[str, Any]]) -> float | None:
+    """Seed-steps/s of a sweep's programs (``program_point`` rows): all their timed seed-steps
+    over all their timed chunk seconds, compile excluded; None if a program failed."""
+    if any("error" in r for r in rows):
+        return None
+    steps = sum(r["runs"] * r["chunk_steps"] * len(r["chunk_s"]) for r in rows)
+    return steps / sum(sum(r["chunk_s"]) for r in rows)
+
+
 def grid_comparison(points: dict[str, list[dict[str, Any]]]) -> dict[str, Any]:
-    """Seed-steps/s of a whole sweep both ways (total seed-steps over total timed chunk time
-    of its programs, compile excluded) and their ratio."""
-
-    def rate(rows: list[dict[str, Any]]) -> float | None:
-        if any("error" in r for r in rows):
-            return None
-        steps = sum(r["runs"] * r["chunk_steps"] * len(r["chunk_s"]) for r in rows)
-        return steps / sum(sum(r["chunk_s"]) for r in rows)
-
-    grid, single = rate(points["grid"]), rate(points["single"])
+    """Seed-steps/s of a whole sweep both ways (``sweep_rate``) and their ratio."""
+    grid, single = sweep_rate(points["grid"]), sweep_rate(points["single"])
     return {
         "grid_seed_steps_per_s": grid,
         "single_seed_steps_per_s": single,
@@ -577,14 +578,29 @@ def measure(spec: dict[str, Any], devices: int, python: str = sys.executable) ->
     env = dict(os.environ, XLA_FLAGS=xla_flags(devices), OMP_NUM_THREADS="1")
     env.update(OPENBLAS_NUM_THREADS="1", MKL_NUM_THREADS="1")
     cmd = [python, "-m", "experiments.bench", "--worker", json.dumps(spec)]
-    proc = subprocess.run(
-        cmd, env=env, stdout=subprocess.PIPE, text=True, cwd=Path(__file__).resolve().parent.parent
-    )
+    data, error = worker_output(cmd, env)
+    if error:
+        log(f"worker failed ({error}): {spec}")
+        return {**spec, "error": error}
+    return data
+
+
+def worker_output(
+    cmd: list[str], env: dict[str, str], timeout: float | None = None
+) -> tuple[dict[str, Any], str | None]:
+    """Run a worker command (it prints one JSON line last on stdout) from the repository root,
+    for at most ``timeout`` seconds: (its JSON, None), or ({}, why it failed)."""
+    root = Path(__file__).resolve().parent.parent
+    try:
+        proc = subprocess.run(
+            cmd, env=env, stdout=subprocess.PIPE, text=True, cwd=root, timeout=timeout
+        )
+    except subprocess.TimeoutExpired:
+        return {}, f"stopped by the time guard after {timeout:.0f} s"
     lines = [line for line in proc.stdout.splitlines() if line.startswith("{")]
     if proc.returncode or not lines:
-        log(f"worker failed (exit {proc.returncode}): {spec}")
-        return {**spec, "error": f"exit {proc.returncode}"}
-    return json.loads(lines[-1])
+        return {}, f"exit {proc.returncode}"
+    return json.loads(lines[-1]), None
 
 
 def parse_ints(text: str) -> list[int]:

@@ -28,7 +28,6 @@ import argparse
 import json
 import os
 import platform
-import subprocess
 import sys
 import time
 from datetime import datetime, timezone
@@ -40,6 +39,8 @@ from experiments.bench import (
     QUADROTOR_PANEL_SEED_STEPS,
     format_table,
     log,
+    sweep_rate,
+    worker_output,
     xla_flags,
 )
 
@@ -160,16 +161,8 @@ def worker_cmd(spec: dict[str, Any]) -> list[str]:
 def run_worker(cmd: list[str], env: dict[str, str], timeout: float) -> dict[str, Any]:
     """Run ``cmd`` (a worker printing one JSON line last on stdout) for at most ``timeout``
     seconds; returns its JSON, or ``{"error": ...}`` when it failed or ran out of time."""
-    try:
-        proc = subprocess.run(
-            cmd, env=env, stdout=subprocess.PIPE, text=True, cwd=ROOT, timeout=max(timeout, 1.0)
-        )
-    except subprocess.TimeoutExpired:
-        return {"error": f"stopped by the time guard after {timeout:.0f} s"}
-    lines = [line for line in proc.stdout.splitlines() if line.startswith("{")]
-    if proc.returncode or not lines:
-        return {"error": f"exit {proc.returncode}"}
-    return json.loads(lines[-1])
+    data, error = worker_output(cmd, env, max(timeout, 1.0))
+    return {"error": error} if error else data
 
 
 def plan_programs(task: str, methods: list[str], seeds: int) -> list[list[str]]:
@@ -207,19 +200,15 @@ def program_spec(args: argparse.Namespace, task: str, methods: list[str], seeds:
 
 
 def grid_summary(rows: list[dict[str, Any]]) -> dict[str, Any]:
-    """A grid's rate (its seed-steps over its programs' timed seconds), runs and compile
-    seconds; the rate is None unless every program was measured."""
+    """A grid's rate (``bench.sweep_rate``), runs and compile seconds; the rate is None unless
+    every program was measured."""
     done = [r for r in rows if "error" not in r]
-    summary: dict[str, Any] = {
+    return {
         "runs": sum(r.get("runs", 0) for r in done),
         "compile_s": sum(r["compile_s"] for r in done),
         "complete": len(done) == len(rows),
-        "seed_steps_per_s": None,
+        "seed_steps_per_s": sweep_rate(rows) if rows else None,
     }
-    if summary["complete"] and done:
-        steps = sum(r["runs"] * r["chunk_steps"] * len(r["chunk_s"]) for r in done)
-        summary["seed_steps_per_s"] = steps / sum(sum(r["chunk_s"]) for r in done)
-    return summary
 
 
 def measure_grid(
