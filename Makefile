@@ -16,7 +16,7 @@ CLUSTER ?=
 # --devices defaults to the same 2).
 HOST_DEVICES ?= --xla_force_host_platform_device_count=2
 
-.PHONY: install test lint sweep plot publish report bench bench-gpu bench-peer deploy-demo envelopes verify-envelopes show clean
+.PHONY: install test lint sweep plot publish report bench bench-gpu bench-peer deploy-demo mismatch envelopes verify-envelopes show clean
 
 install: $(STAMP)
 
@@ -91,6 +91,16 @@ bench-peer: $(STAMP) $(PEER_VENV)/.installed $(JAXPEER_VENV)/.installed
 MINUTES ?= 10
 deploy-demo: $(STAMP)
 	$(PY) -m experiments.deploy_demo --minutes $(MINUTES) --out $(OUT)/deploy-demo
+
+# Issue 21 on plants the model got wrong (docs/results-mismatch.md): the safe controller alone
+# over each declared range (seconds), then the training runs (about 2 h on two cores; resumable),
+# published to docs/results/mismatch/ with their figures and tables.
+mismatch: $(STAMP)
+	$(PY) -m experiments.mismatch
+	$(PY) -m experiments.mismatch --train --runs $(OUT)/mismatch --seeds $(SEEDS)
+	for t in quadrotor cartpole glucose; do $(PY) -m experiments.publish --task $$t \
+		--runs $(OUT)/mismatch --to docs/results/mismatch --images docs/images || exit 1; done
+	$(PY) -m experiments.publish --tables-only
 
 # Regenerate / re-verify the committed safety envelopes (offline, cvxpy + Clarabel).
 envelopes: $(STAMP)

@@ -14,6 +14,7 @@ evaluation does not squash the rest.
 from __future__ import annotations
 
 import argparse
+import json
 import sys
 from pathlib import Path
 
@@ -148,6 +149,66 @@ def plot_task(task: str, out: str | Path, path: str | Path | None = None) -> Pat
     from autosafe_jax.storage import atomic_write
 
     target = Path(path) if path else root / "figure4.png"
+    target.parent.mkdir(parents=True, exist_ok=True)
+    atomic_write(target, lambda f: fig.savefig(f, format="png", dpi=120))
+    plt.close(fig)
+    return target
+
+
+def run_label(config: dict) -> str:
+    """A short legend label of a variant run from its ``config.json``: method, envelope, plant."""
+    envelope = ", robust envelope" if config.get("robust_envelope") else ""
+    if config.get("randomise_plant"):
+        plant = "randomised plant"
+    elif config.get("env_overrides"):
+        plant = "mismatched plant"
+    else:
+        plant = "nominal plant"
+    return f"{config['method']}{envelope}, {plant}"
+
+
+def plot_runs(root: str | Path, path: str | Path, title: str) -> Path:
+    """Draw every run directory under ``root`` (variants included; labelled by ``run_label``,
+    the robust envelope's runs dashed) into ``path``: return and cumulative violations."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    from autosafe_jax.storage import atomic_write
+
+    runs = sorted(p for p in Path(root).iterdir() if (p / "metrics.jsonl").exists())
+    if not runs:
+        raise SystemExit(f"error: no results under {root} (run the sweep first)")
+    fig, (ax_ret, ax_vio) = plt.subplots(1, 2, figsize=(12, 4.6))
+    for run in runs:
+        config = json.loads((run / "config.json").read_text())
+        curve = load_curves(run)
+        style = method_style(config["method"])
+        style["linestyle"] = "--" if config.get("robust_envelope") else "-"
+        if not config.get("env_overrides") and not config.get("randomise_plant"):
+            style["marker"] = "o"
+        steps, label = curve["step"][0], run_label(config)
+        mean, error = mean_and_error(curve["eval_return"])
+        ax_ret.plot(steps, mean, label=f"{label}: {mean[-1]:.1f}", **style)
+        ax_ret.fill_between(steps, mean - error, mean + error, color=style["color"], alpha=0.1)
+        vmean = curve["train_violations"].mean(0)
+        ax_vio.plot(steps, vmean, label=f"{label}: {vmean[-1]:.1f}", **style)
+    ax_ret.set(title=f"{title}: evaluation return", xlabel="env steps", ylabel="return")
+    ax_vio.set(
+        title=f"{title}: violations (training)",
+        xlabel="env steps",
+        ylabel="violation episodes per seed (cumulative, symlog axis)",
+    )
+    ax_vio.set_yscale("symlog", linthresh=1.0)
+    ax_vio.set_ylim(bottom=-0.1)
+    for ax in (ax_ret, ax_vio):
+        ax.grid(alpha=0.3)
+        ax.ticklabel_format(axis="x", style="sci", scilimits=(0, 0))
+        ax.legend(fontsize=7)
+    fig.suptitle("mean (± standard error for the return) over seeds", fontsize=9)
+    fig.tight_layout()
+    target = Path(path)
     target.parent.mkdir(parents=True, exist_ok=True)
     atomic_write(target, lambda f: fig.savefig(f, format="png", dpi=120))
     plt.close(fig)

@@ -414,6 +414,120 @@ def peak_kind(root: Path) -> str:
     return table(header + [f"layer chain, {r} run(s)/device" for r in runs], rows)
 
 
+def at_step(run_dir: Path, step: int) -> dict:
+    """One run's evaluation return (mean, s.e., seeds) after the chunk ending at ``step`` and its
+    training violations up to then (total and per seed); a ``ValueError`` if it never got there."""
+    from experiments.plot import load_curves, mean_and_error
+
+    curves = load_curves(run_dir)
+    steps = curves["step"][0] if curves else []
+    if step not in steps:
+        raise ValueError(f"{run_dir} has no evaluation at step {step} (it has {list(steps)})")
+    col = list(steps).index(step)
+    ret, vio = curves["eval_return"][:, : col + 1], curves["train_violations"][:, col]
+    return {
+        "seeds": ret.shape[0],
+        "return": float(ret[:, -1].mean()),
+        "return_se": float(mean_and_error(ret)[1][-1]),
+        "violations": int(vio.sum()),
+        "violations_per_seed": [int(x) for x in vio],
+    }
+
+
+def plant_text(config: dict) -> str:
+    """The plant a run trained on: its environment overrides, drawn per episode, or nominal."""
+    if config.get("randomise_plant"):
+        return "drawn per episode from the range"
+    overrides = config.get("env_overrides") or []
+    return ", ".join(f"{k}={v:g}" for k, v in overrides) if overrides else "nominal (the model's)"
+
+
+def mismatch_kind(root: Path) -> str:
+    """Runs of one task on plants other than the model's (``<results>/mismatch/<task>/``): per
+    plant, method and envelope, the return at the shared budget and the training violations;
+    on the nominal plant also the task's Figure 4 run of the same method at the same step."""
+    from autosafe_jax.methods import get_method
+
+    runs = [p for p in root.iterdir() if (p / "metrics.jsonl").exists()] if root.is_dir() else []
+    if not runs:
+        raise ValueError(f"no run under {root} has metrics.jsonl")
+    configs = {p: json.loads((p / "config.json").read_text()) for p in runs}
+    steps = min(summarise(p)["steps"] for p in runs)
+    order = list(LABELS)
+
+    def rank(p: Path) -> tuple:
+        c = configs[p]
+        nominal_plant = not c.get("env_overrides") and not c.get("randomise_plant")
+        method = order.index(c["method"]) if c["method"] in order else len(order)
+        return (nominal_plant, plant_text(c), method, bool(c.get("robust_envelope")))
+
+    rows, stats = [], []
+    for p in sorted(runs, key=rank):
+        c = configs[p]
+        envelope = "robust" if c.get("robust_envelope") else "nominal"
+        if not get_method(c["method"]).needs_envelope:
+            envelope = "none (model-free)"
+        rows.append((plant_text(c), LABELS.get(c["method"], c["method"]), envelope))
+        stats.append(at_step(p, steps))
+        figure4 = root.parent.parent / root.name / c["method"]
+        if (
+            plant_text(c).startswith("nominal")
+            and c.get("robust_envelope")
+            and (figure4 / "metrics.jsonl").exists()
+        ):
+            rows.append((plant_text(c), rows[-1][1], "nominal (Figure 4 run)"))
+            stats.append(at_step(figure4, steps))
+    places = decimals([s["return"] for s in stats])
+    body = [
+        [
+            *row,
+            mean_se(s["return"], s["return_se"], s["seeds"], places),
+            violations_text(s["violations"], s["violations_per_seed"]),
+        ]
+        for row, s in zip(rows, stats, strict=True)
+    ]
+    seeds = stats[0]["seeds"]
+    header = [
+        "plant",
+        "method",
+        "envelope",
+        f"eval return after {steps_text(steps)} steps, {seeds} seeds",
+        "training episodes ended by a violation (per seed)",
+    ]
+    return table(header, body)
+
+
+def safe_controller_kind(root: Path) -> str:
+    """The safe controller alone on the range's plants and on the nominal plant, nominal
+    against robust envelope (``root/safe_controller.json``, from ``experiments.mismatch``)."""
+    result = json.loads((root / "safe_controller.json").read_text())
+    rows = []
+    for task, r in result.items():
+        plants = len(r["nominal"]["plants"])
+        for kind in ("nominal", "robust"):
+            k = r[kind]
+            rows.append(
+                [
+                    task,
+                    kind,
+                    f"{k['plants_violated']} of {plants} ({r['corners']} corners)",
+                    f"{k['violating_starts']} of {plants * r['starts']}",
+                    f"{k['largest_risk']:.2f}",
+                    f"{k['nominal_plant']['violating_starts']} of {r['starts']}, "
+                    f"{k['nominal_plant']['largest_risk']:.2f}",
+                ]
+            )
+    header = [
+        "task",
+        "envelope",
+        "plants with a violation",
+        "closed loops ending in a violation",
+        "largest e'Pe",
+        "nominal plant: closed loops ending in a violation, largest e'Pe",
+    ]
+    return table(header, rows)
+
+
 KINDS: dict[str, Callable[[Path], str]] = {
     "summary": summary_kind,
     "curve": curve_kind,
@@ -425,6 +539,8 @@ KINDS: dict[str, Callable[[Path], str]] = {
     "profile": profile_kind,
     "peak": peak_kind,
     "tried": tried_kind,
+    "mismatch": mismatch_kind,
+    "safe-controller": safe_controller_kind,
 }
 
 
@@ -507,13 +623,20 @@ def main(argv: list[str] | None = None) -> int:
     if args.task is None:
         parser.error("--task is required (or --tables-only)")
     published = publish_task(args.task, Path(args.runs), Path(args.to))
-    from experiments.plot import plot_task
+    from experiments.plot import methods_with_results, plot_runs, plot_task
 
-    figure = plot_task(args.task, args.to, Path(args.images) / f"figure4_{args.task}.png")
+    root = Path(args.to) / args.task
+    if methods_with_results(root):
+        figure = plot_task(args.task, args.to, Path(args.images) / f"figure4_{args.task}.png")
+        summary = curve_kind(root)
+    else:  # only variants (e.g. the runs on mismatched plants): every run in one figure
+        name = f"{Path(args.to).name}_{args.task}.png"
+        figure = plot_runs(root, Path(args.images) / name, args.task)
+        summary = mismatch_kind(root)
     for method, finished in published.items():
         state = "finished" if finished else "NOT finished (partial curves)"
         print(f"{args.task}/{method}: {state}", file=sys.stderr)
-    print(curve_kind(Path(args.to) / args.task), file=sys.stderr)
+    print(summary, file=sys.stderr)
     print(json.dumps({"task": args.task, "methods": published, "figure": str(figure)}))
     return 0
 

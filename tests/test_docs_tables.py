@@ -26,11 +26,22 @@ RESULTS = ROOT / "docs" / "results"
 
 # Pages whose tables of run data must all be generated, and the blocks each must hold.
 REQUIRED = {
-    "README.md": {"cartpole:summary", "glucose:summary", "deploy-demo:deploy"},
+    "README.md": {
+        "cartpole:summary",
+        "glucose:summary",
+        "deploy-demo:deploy",
+        "mismatch/quadrotor:mismatch",
+    },
     "docs/deployment.md": {"deploy-demo:deploy", "../bench:latency"},
     "docs/results.md": {"pilot:runs"},
     "docs/results-cartpole.md": {"cartpole:curve", "cartpole:timing"},
     "docs/results-glucose.md": {"glucose:curve", "glucose:timing"},
+    "docs/results-mismatch.md": {
+        "mismatch:safe-controller",
+        "mismatch/quadrotor:mismatch",
+        "mismatch/cartpole:mismatch",
+        "mismatch/glucose:mismatch",
+    },
 }
 
 

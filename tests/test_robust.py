@@ -122,48 +122,23 @@ def test_the_cartpole_linearisation_with_friction_is_the_plants_jacobian():
 
 
 def test_the_safe_controller_keeps_every_plant_of_the_range_safe_from_the_robust_envelope():
-    """The certificate on the nonlinear plant: a = clip(K e) from 64 starts on the boundary of
-    the robust envelope, 500 steps, on the 16 corners of the declared range and 16 random draws
-    (masses and frictions, envs_mjx's vmappable params): no violation."""
-    import itertools
-
-    import jax
-    import jax.numpy as jnp
-
+    """The certificate on the nonlinear plant: a = clip(K e) from 64 starts in the robust
+    envelope (every row's touching point, boundary and interior points), 500 steps, on the 16
+    corners of the declared range and 16 random draws (masses and frictions, envs_mjx's
+    vmappable params): no violation, and the state never leaves the envelope."""
     import envs_mjx
-    from envs_mjx.common import first_state
+    from envs_mjx.randomise import declared_ranges
+    from experiments.mismatch import closed_loops, envelope_starts, range_plants
 
     nominal = cartpole_model.model()
     vertices = vertex_models(nominal, cartpole_model.linearisation, cartpole_model.UNCERTAIN)
     robust, report = solve(nominal, vertices=vertices)
     assert len(report["vertices"]) == 16
-    rng = np.random.default_rng(0)
-    ranges = cartpole_model.UNCERTAIN
-    plants = [dict(zip(ranges, c, strict=True)) for c in itertools.product(*ranges.values())]
-    plants += [{k: rng.uniform(*r) for k, r in ranges.items()} for _ in range(16)]
     env = envs_mjx.make("cartpole")
-    params = jax.tree.map(
-        lambda *x: jnp.stack(x),
-        *[env.params.replace(**{k: jnp.float32(v) for k, v in p.items()}) for p in plants],
-    )
-    directions = rng.normal(size=(64, 4))
-    directions /= np.linalg.norm(directions, axis=1, keepdims=True)
-    starts = jnp.asarray(directions @ np.linalg.cholesky(robust.Q).T, jnp.float32)  # e'Pe = 1
-    gain = jnp.asarray(robust.K, jnp.float32)
-
-    def episode(plant, e0):
-        obs, e = env.observe(plant, e0, e0)
-
-        def body(state, _):
-            action = jnp.clip(gain @ state.safety_state, -plant.force_limit, plant.force_limit)
-            after = env.step(state, action, plant)
-            return after, after.violation
-
-        _, violated = jax.lax.scan(body, first_state(e0, obs, e), None, length=500)
-        return jnp.max(violated)
-
-    per_plant = jax.jit(jax.vmap(lambda p: jax.vmap(lambda e: episode(p, e))(starts)))(params)
-    assert float(jnp.sum(per_plant)) == 0.0
+    plants = range_plants(declared_ranges(env), 16, seed=0)
+    violated, risk = closed_loops(env, robust, plants, envelope_starts(robust, 64, seed=0))
+    assert violated.shape == (32, 64) and violated.sum() == 0
+    assert risk.max() <= 1.0 + 1e-3
 
 
 def test_the_cli_solves_and_verifies_a_robust_artifact_beside_the_nominal_one(tmp_path, capsys):
@@ -195,51 +170,22 @@ def test_the_committed_robust_artifact_is_the_verified_one_and_holds_over_the_ra
 
 def test_glucose_robust_envelope_keeps_every_patient_of_the_range_above_the_limit():
     """The committed glucose-robust envelope: verified over p2, p3, n at +-25 %, and on the
-    nonlinear plant with its meal, a = clip(K e, 0, insulin_max) from 64 starts on the envelope's
-    boundary keeps the 8 corner patients and 8 random ones above G = 10 mg/dL for 200 steps."""
-    import itertools
-
-    import jax
-    import jax.numpy as jnp
-
+    nonlinear plant with its meal, a = clip(K e, 0, insulin_max) from 64 starts in the envelope
+    keeps the 8 corner patients and 8 random ones above G = 10 mg/dL (the safety row) for the
+    episode's 200 steps."""
     import envs_mjx
-    from envs_mjx.common import first_state
+    from envs_mjx.randomise import declared_ranges
+    from experiments.mismatch import closed_loops, envelope_starts, range_plants
     from lmi.envelope import load_envelope
-    from lmi.models import glucose as glucose_model
     from lmi.robust import verify_robust
 
     robust = load_envelope("glucose-robust")
     assert verify_robust(robust, "glucose", samples=50)["worst_lyapunov_rate"] < 0
     env = envs_mjx.make("glucose")
-    rng = np.random.default_rng(0)
-    ranges = glucose_model.UNCERTAIN
-    field = {"p2": "p2", "p3": "p3", "n_decay": "n"}  # model name -> envs_mjx params field
-    plants = [dict(zip(ranges, c, strict=True)) for c in itertools.product(*ranges.values())]
-    plants += [{k: rng.uniform(*r) for k, r in ranges.items()} for _ in range(8)]
-    params = jax.tree.map(
-        lambda *x: jnp.stack(x),
-        *[env.params.replace(**{field[k]: jnp.float32(v) for k, v in p.items()}) for p in plants],
-    )
-    directions = rng.normal(size=(64, 3))
-    directions /= np.linalg.norm(directions, axis=1, keepdims=True)
-    starts = jnp.asarray(directions @ np.linalg.cholesky(robust.Q).T, jnp.float32)
-    gain = jnp.asarray(robust.K, jnp.float32)
-
-    def lowest_glucose(plant, e0):
-        s = jnp.concatenate([e0 + jnp.asarray(env.s_star), jnp.zeros(1)])
-        obs, e = env.observe(plant, s, s)
-
-        def body(state, _):
-            action = jnp.clip(gain @ state.safety_state, 0.0, plant.insulin_max)
-            after = env.step(state, action, plant)
-            return after, (after.violation, after.pipeline_state[0])
-
-        _, (violated, glucose) = jax.lax.scan(body, first_state(s, obs, e), None, length=200)
-        return jnp.max(violated), jnp.min(glucose)
-
-    run = jax.vmap(lambda p: jax.vmap(lambda e: lowest_glucose(p, e))(starts))
-    violated, lowest = jax.jit(run)(params)
-    assert float(jnp.sum(violated)) == 0.0 and float(jnp.min(lowest)) > 10.0
+    plants = range_plants(declared_ranges(env), 8, seed=0)
+    assert plants[0].keys() == {"p2", "p3", "n"}
+    violated, _ = closed_loops(env, robust, plants, envelope_starts(robust, 64, seed=0))
+    assert violated.shape == (16, 64) and violated.sum() == 0
 
 
 def test_a_run_can_freeze_the_robust_envelope_in_instead_of_the_nominal_one():
@@ -307,82 +253,24 @@ def test_the_quadrotor_robust_artifact_holds_over_its_mass_and_inertia_range():
     assert offset_invariance(robust, *heavy)["offset_margin"] >= 0
 
 
-def envelope_starts(envelope, count: int, seed: int) -> np.ndarray:
-    """(count, n) starts in the envelope: every state row's touching point on the boundary,
-    then random boundary points, then random interior points."""
-    Q = envelope.Q
-    rows = np.asarray(envelope.state_rows)
-    touch = (Q @ rows.T / np.sqrt(np.einsum("ki,ij,kj->k", rows, Q, rows))).T
-    rng = np.random.default_rng(seed)
-    rest, n = count - touch.shape[0], Q.shape[0]
-    z = rng.normal(size=(rest, n))
-    z /= np.linalg.norm(z, axis=1, keepdims=True)
-    radius = np.ones(rest)
-    radius[rest // 2 :] = rng.uniform(size=rest - rest // 2) ** (1.0 / n)
-    starts = np.concatenate([touch, (z * radius[:, None]) @ np.linalg.cholesky(Q).T])
-    return starts.astype(np.float32)
-
-
-def quadrotor_plants(count: int, seed: int) -> list:
-    """The 16 corners of the quadrotor's declared range, then ``count`` uniform draws."""
-    import itertools
-
-    from lmi.models import quadrotor as quadrotor_model
-
-    ranges = quadrotor_model.UNCERTAIN
-    rng = np.random.default_rng(seed)
-    plants = [dict(zip(ranges, c, strict=True)) for c in itertools.product(*ranges.values())]
-    plants += [{k: rng.uniform(*r) for k, r in ranges.items()} for _ in range(count)]
-    return plants
-
-
-def quadrotor_closed_loops(envelope, plants, starts, steps: int = 1000):
-    """``a = clip(K e + a*, 0, f_max)`` from each start (k, 12) on each plant for ``steps``
-    steps: per plant and start, (violated, lowest z, largest e'Pe)."""
-    import jax
-    import jax.numpy as jnp
-
-    import envs_mjx
-
-    env = envs_mjx.make("quadrotor")
-    params = jax.tree.map(
-        lambda *x: jnp.stack(x),
-        *[env.params.replace(**{k: jnp.float32(v) for k, v in p.items()}) for p in plants],
-    )
-    gain, weight = jnp.asarray(envelope.K, jnp.float32), jnp.asarray(envelope.P, jnp.float32)
-    a_star, s_star = jnp.asarray(envelope.a_star, jnp.float32), jnp.asarray(env.s_star)
-
-    def rollout(plant, e0):
-        state = env.reset(jax.random.key(0)).replace(pipeline_state=e0 + s_star)
-
-        def body(state, _):
-            action = jnp.clip(gain @ state.safety_state + a_star, 0.0, plant.f_max)
-            state = env.step(state, action, plant)
-            e = state.safety_state
-            return state, (state.violation, state.pipeline_state[2], e @ weight @ e)
-
-        _, (violated, z, risk) = jax.lax.scan(body, state, None, length=steps)
-        return jnp.max(violated), jnp.min(z), jnp.max(risk)
-
-    run = jax.vmap(lambda p: jax.vmap(lambda e: rollout(p, e))(starts))
-    return jax.device_get(jax.jit(run)(params))
-
-
 def test_the_quadrotor_robust_envelope_keeps_every_vehicle_of_the_range_safe():
     """The certificate on the nonlinear plant: from 48 starts in the robust envelope (every
     row's touching point, random boundary and interior points), 1000 steps on the 16 corners of
     the mass/inertia range and 16 random draws: no violation. The heavy vehicles sink to their
-    drifted equilibrium low in the envelope but stay above the floor. The nominal envelope,
+    drifted equilibrium low in the envelope and never leave it. The nominal envelope,
     from its own boundary, crashes the heaviest one into the floor."""
+    import envs_mjx
+    from envs_mjx.randomise import declared_ranges
+    from experiments.mismatch import closed_loops, envelope_starts, range_plants
     from lmi.envelope import load_envelope
 
+    env = envs_mjx.make("quadrotor")
     robust = load_envelope("quadrotor-robust")
-    plants = quadrotor_plants(16, seed=0)
-    starts = envelope_starts(robust, 48, seed=5)
-    violated, lowest, risk = quadrotor_closed_loops(robust, plants, starts)
+    plants = range_plants(declared_ranges(env), 16, seed=0)
+    violated, risk = closed_loops(env, robust, plants, envelope_starts(robust, 48, seed=5))
     assert violated.sum() == 0, f"{int(violated.sum())} closed loops violated"
-    assert lowest.min() > 0.0 and risk.max() < 1.6
+    assert risk.max() <= 1.0 + 1e-3  # the drifted equilibria stay inside the envelope
     nominal = load_envelope("quadrotor")
     heavy = [p for p in plants[:16] if p["mass"] == max(q["mass"] for q in plants)][:1]
     starts = envelope_starts(nominal, 48, seed=5)
-    assert quadrotor_closed_loops(nominal, heavy, starts)[0].sum() > 0
+    assert closed_loops(env, nominal, heavy, starts)[0].sum() > 0
