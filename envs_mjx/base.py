@@ -202,8 +202,7 @@ class AutoResetWrapper(Wrapper):
         )
         after = self.env.step(inner, action, params)
         rng, reset_rng = jax.random.split(state.info["reset_rng"])
-        fresh = self.env.reset(reset_rng, params)
-        restarted = restart_where(after.done > 0.5, fresh, after)
+        restarted = restart_ended(self.env, after.done > 0.5, reset_rng, after, params)
         return with_own_keys(restarted, info=_wrapper_info(rng, after))
 
 
@@ -218,6 +217,43 @@ def _wrapper_info(rng: jax.Array, state: EnvState) -> dict[str, Any]:
         "final_safety_state": state.safety_state,
         "final_metrics": state.metrics,
     }
+
+
+def restart_ended(
+    env: SafeEnv, ended: jax.Array, reset_rng: jax.Array, after: EnvState, params: Any = None
+) -> EnvState:
+    """``restart_where(ended, env.reset(reset_rng, params), after)``, computing the reset only
+    when it is used: unbatched under ``lax.cond``; vmapped, by a batching rule that resets the
+    whole batch, then picks per member, on the steps where some member ended and skips the
+    reset on every other step (plain ``vmap`` would reset every member on every step: an
+    MJX reset costs several per cent of a quadruped training step). The values are the same
+    either way, bit for bit in the cart-pole and quadrotor training programs; XLA compiles a
+    reset in its own branch and may round its arithmetic differently by an ulp (the
+    quadruped's training numbers changed at that level with this rule).
+
+    ended: () bool (a leading batch axis under vmap); reset_rng: a PRNG key; after: the
+    stepped state; params: the task's params or None."""
+
+    def fresh_where_ended(ended, reset_rng, after, params):
+        return restart_where(ended, env.reset(reset_rng, params), after)
+
+    @jax.custom_batching.custom_vmap
+    def restart(ended, reset_rng, after, params):
+        return jax.lax.cond(
+            ended, fresh_where_ended, lambda *_: after, ended, reset_rng, after, params
+        )
+
+    @restart.def_vmap
+    def restart_batch(axis_size, in_batched, ended, reset_rng, after, params):
+        def batched(leaf: jax.Array, is_batched: bool) -> jax.Array:
+            return leaf if is_batched else jnp.broadcast_to(leaf, (axis_size, *jnp.shape(leaf)))
+
+        args = jax.tree.map(batched, (ended, reset_rng, after, params), tuple(in_batched))
+        # Under an outer vmap ``any`` is batched too and the cond becomes a select: still exact.
+        out = jax.lax.cond(jnp.any(args[0]), jax.vmap(fresh_where_ended), lambda *_: args[2], *args)
+        return out, jax.tree.map(lambda _: True, out)
+
+    return restart(ended, reset_rng, after, params)
 
 
 def restart_where(ended: jax.Array, fresh: EnvState, after: EnvState) -> EnvState:

@@ -113,6 +113,79 @@ def test_wrapper_vmaps(wrapped):
     assert out.obs.shape == (8, env.observation_size)
 
 
+class _CountingResets:
+    """A task whose ``reset`` reports each time it is executed (a host callback), to see
+    which resets a compiled step really runs."""
+
+    def __init__(self, env):
+        self.env, self.calls = env, 0
+
+    def _count(self, key_data):
+        # One per member, whether vmap hands the callback the batch or one member at a time.
+        self.calls += np.asarray(key_data).reshape(-1, 2).shape[0]
+
+    def reset(self, rng, params=None):
+        jax.debug.callback(self._count, jax.random.key_data(rng))
+        return self.env.reset(rng, params)
+
+
+def _restart_case(batch: int, ended: list[bool]):
+    """``batch`` stepped cart-pole states, their reset keys and ``ended`` as an array."""
+    env = envs_mjx.make("cartpole", episode_length=SHORT)
+    keys = jax.random.split(jax.random.key(4), batch)
+    after = jax.vmap(env.step)(jax.vmap(env.reset)(keys), jnp.ones((batch, 1)))
+    reset_keys = jax.random.split(jax.random.key(5), batch)
+    return env, jnp.array(ended), reset_keys, after
+
+
+@pytest.mark.parametrize(
+    "ended", [[False, False, False, False], [False, True, False, False], [True] * 4]
+)
+def test_restart_ended_equals_resetting_every_member_and_runs_only_needed_resets(ended):
+    from envs_mjx.base import restart_ended, restart_where
+
+    env, ended_arr, reset_keys, after = _restart_case(4, ended)
+    counting = _CountingResets(env)
+    got = jax.jit(jax.vmap(lambda e, k, a: restart_ended(counting, e, k, a)))(
+        ended_arr, reset_keys, after
+    )
+    jax.effects_barrier()
+    want = jax.jit(jax.vmap(lambda e, k, a: restart_where(e, env.reset(k), a)))(
+        ended_arr, reset_keys, after
+    )
+    for g, w in zip(jax.tree.leaves(got), jax.tree.leaves(want), strict=True):
+        np.testing.assert_array_equal(np.asarray(g), np.asarray(w))
+    # The whole batch is reset, but only on a step where some member ended.
+    assert counting.calls == (4 if any(ended) else 0)
+
+
+def test_restart_ended_unbatched_and_under_nested_vmap():
+    from envs_mjx.base import restart_ended, restart_where
+
+    env, ended_arr, reset_keys, after = _restart_case(4, [False, True, True, False])
+    args = (ended_arr, reset_keys, after)
+    plain_fn = lambda e, k, a: restart_where(e, env.reset(k), a)  # noqa: E731
+    new_fn = lambda e, k, a: restart_ended(env, e, k, a)  # noqa: E731
+    grid = lambda x: x.reshape(2, 2, *x.shape[1:])  # noqa: E731
+    twice = jax.tree.map(grid, args)
+    plain = jax.jit(jax.vmap(jax.vmap(plain_fn)))(*twice)
+    nested = jax.jit(jax.vmap(jax.vmap(new_fn)))(*twice)
+    # Under two vmaps the rule's cond is a select and XLA fuses the reset's arithmetic into
+    # another kernel than the plain program's: the same values up to float32 rounding.
+    for p, n in zip(jax.tree.leaves(plain), jax.tree.leaves(nested), strict=True):
+        np.testing.assert_allclose(np.asarray(p), np.asarray(n), rtol=1e-6, atol=1e-7)
+    counting = _CountingResets(env)
+    one_plain = jax.jit(plain_fn)
+    one = jax.jit(lambda e, k, a: restart_ended(counting, e, k, a))
+    for i in range(4):
+        member = jax.tree.map(lambda x, i=i: x[i], args)
+        want, got = one_plain(*member), one(*member)
+        for w, g in zip(jax.tree.leaves(want), jax.tree.leaves(got), strict=True):
+            np.testing.assert_array_equal(np.asarray(w), np.asarray(g))
+    jax.effects_barrier()
+    assert counting.calls == 2  # members 1 and 2 ended
+
+
 @pytest.mark.parametrize("verbose", [False, True])
 def test_missing_warp_notices_are_filtered_unless_verbose(verbose):
     """mujoco.mjx prints two notices about its optional GPU backend on every import; importing
