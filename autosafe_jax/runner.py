@@ -655,14 +655,18 @@ def write_done(
     program: str | None = None,
 ) -> None:
     """``done.json`` of a finished run: compile time, mean chunk time, seed-steps/s of the
-    program that trained it, devices, the CPU it ran on (``cpu``, and ``host``: the
-    ``host_fingerprint``, since the numbers repeat bit for bit only on the same kind of CPU),
-    and ``program`` (the grid's methods, when it shared one)."""
+    program that trained it (at the mean chunk time, and ``median_seed_steps_per_s`` at the
+    median one, which chunks slowed by other work on the machine move less), devices, the
+    CPU it ran on (``cpu``, and ``host``: the ``host_fingerprint``, since the numbers repeat
+    bit for bit only on the same kind of CPU), and ``program`` (the grid's methods, when it
+    shared one). chunk_s: the seconds of each chunk this process trained."""
     mean = float(np.mean(chunk_s)) if chunk_s else None
+    median = float(np.median(chunk_s)) if chunk_s else None
     summary = {
         "compile_s": compile_s,
         "mean_chunk_s": mean,
         "seed_steps_per_s": seed_steps_per_chunk / mean if mean else None,
+        "median_seed_steps_per_s": seed_steps_per_chunk / median if median else None,
         "devices": devices,
         "cpu": cpu_model(),
         "host": host_fingerprint(),

@@ -150,14 +150,19 @@ def group_left(group: Group, out: Path, kept: Path) -> int:
 
 def kept_rates(plan: list[Group], kept: Path) -> dict[str, float]:
     """Per task, the mean seed-steps/s of the programs of its kept groups (their
-    ``done.json``); tasks without one are absent."""
+    ``done.json``: the rate at the median chunk where it has one, else at the mean chunk);
+    tasks without one are absent."""
     import json
 
     rates: dict[str, list[float]] = {}
     for group in plan:
         for name in run_names(group):
             done = group_root(kept, group) / group.task / name / "done.json"
-            if done.exists() and (rate := json.loads(done.read_text()).get("seed_steps_per_s")):
+            if not done.exists():
+                continue
+            record = json.loads(done.read_text())
+            rate = record.get("median_seed_steps_per_s") or record.get("seed_steps_per_s")
+            if rate:
                 rates.setdefault(group.task, []).append(float(rate))
     return {task: sum(r) / len(r) for task, r in rates.items()}
 

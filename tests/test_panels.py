@@ -138,6 +138,20 @@ def test_the_listing_projects_the_hours_left_from_the_kept_groups_rate(tmp_path)
     ]
 
 
+def test_kept_rate_is_the_median_chunks_rate_where_done_json_gives_one(tmp_path):
+    """A group trained beside other work has a few slow chunks that pull its mean rate down:
+    the plan reads the rate at the median chunk, and the mean rate of a done.json without it."""
+    out, kept = tmp_path / "out", tmp_path / "kept"
+    for group in GROUPS:
+        finish(out, group)
+        panels.keep(group, out, kept)
+    median = {"seed_steps_per_s": 100.0, "median_seed_steps_per_s": 160.0}
+    done = group_root(kept, GROUPS[0]) / "quadrotor" / "autosafe" / "done.json"
+    done.write_text(json.dumps(median))
+    # the first group's run at 160 (its median), the second's two runs at 100 (their mean)
+    assert panels.kept_rates(GROUPS, kept) == {"quadrotor": pytest.approx(120.0)}
+
+
 def test_within_trains_only_the_groups_that_finish_in_time_and_says_why_not(
     tmp_path, monkeypatch, capsys
 ):

@@ -157,6 +157,7 @@ def test_resume_equals_uninterrupted_and_skips_finished(tmp_path):
     assert read_metrics(split) == whole
     done = json.loads((split / "done.json").read_text())
     assert done["host"] == host_fingerprint() and done["cpu"] == cpu_model() != ""
+    assert done["median_seed_steps_per_s"] > 0 and done["seed_steps_per_s"] > 0
     assert run(config, split, log=lines.append) == whole
     assert "already finished" in lines[-1]
     stored = json.loads((split / "config.json").read_text())
