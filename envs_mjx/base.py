@@ -202,8 +202,14 @@ class AutoResetWrapper(Wrapper):
         )
         after = self.env.step(inner, action, params)
         rng, reset_rng = jax.random.split(state.info["reset_rng"])
-        restarted = restart_ended(self.env, after.done > 0.5, reset_rng, after, params)
+        restarted = self.restart(after.done > 0.5, reset_rng, after, params)
         return with_own_keys(restarted, info=_wrapper_info(rng, after))
+
+    def restart(
+        self, ended: jax.Array, reset_rng: jax.Array, after: EnvState, params: Any = None
+    ) -> EnvState:
+        """``after`` with a fresh episode where ``ended`` (``restart_ended``)."""
+        return restart_ended(self.env, ended, reset_rng, after, params)
 
 
 _WRAPPER_KEYS = ("reset_rng", "final_obs", "final_safety_state", "final_metrics")

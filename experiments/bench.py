@@ -17,8 +17,10 @@ alone), ``profile`` (XLA's per-op profile of one update by kind: ``experiments.p
 ``tasks`` (compile time and 1-seed throughput of every task at its own buffer size) and
 ``quadruped`` (the quadruped step alone, controller QP + MJX physics, for 1 and ``--seeds``
 environments; the training loop for 1 and ``--seeds`` seeds at the sweep's 10^4-step chunk,
-whose closing 3000-step evaluation is a large part of the quadruped's time; and what the
-paper's budget takes).
+with its closing evaluation of five 750-step episodes timed apart; and what the paper's
+budget takes), ``reset`` (the quadruped's training segment resetting only where an
+episode ended, as shipped, beside resetting every seed on every step), ``grid`` and
+``deploy``.
 """
 
 from __future__ import annotations
@@ -49,6 +51,7 @@ SECTIONS = (
     "scaling",
     "tasks",
     "quadruped",
+    "reset",
     "grid",
     "deploy",
 )
@@ -312,6 +315,56 @@ def env_step_point(spec: dict[str, Any]) -> dict[str, Any]:
     }
 
 
+def reset_point(spec: dict[str, Any]) -> dict[str, Any]:
+    """The quadruped's training segment for ``seeds`` seeds as shipped (``AutoResetWrapper``
+    resets only on steps where some seed's episode ended) and with every seed reset on every
+    step (the wrapper before), compiled side by side and timed in turns: seed-steps/s of
+    each, the best of ``rounds``, and their ratio. ``overrides``: config fields (smaller sizes
+    for a smoke run)."""
+    from unittest import mock
+
+    import jax
+
+    import autosafe_jax.train as train_module
+    from autosafe_jax.config import paper_config
+    from autosafe_jax.runner import SeedParallel
+    from envs_mjx.base import AutoResetWrapper, restart_where
+
+    class ResetEveryStep(AutoResetWrapper):
+        def restart(self, ended, reset_rng, after, params=None):
+            return restart_where(ended, self.env.reset(reset_rng, params), after)
+
+    overrides = spec.get("overrides", {})
+    config = paper_config(spec["task"], "autosafe", seeds=spec["seeds"], **overrides)
+    segments = {}
+    for name, wrapper in (("shipped", AutoResetWrapper), ("every_step", ResetEveryStep)):
+        with mock.patch.object(train_module, "AutoResetWrapper", wrapper):
+            parallel = SeedParallel(train_module.make_train(config))
+        state = parallel.initial_state()
+        sums = parallel.zero_sums(state.step)
+        segment = parallel.segment.lower(state, sums).compile()
+        segments[name] = [segment, *jax.block_until_ready(segment(state, sums))]
+    times: dict[str, list[float]] = {name: [] for name in segments}
+    for _ in range(spec["rounds"]):
+        for name, entry in segments.items():
+            start = time.perf_counter()
+            entry[1:] = jax.block_until_ready(entry[0](*entry[1:]))
+            times[name].append(time.perf_counter() - start)
+    seed_steps = config.seeds * config.segment_steps
+    rates = {name: seed_steps / min(t) for name, t in times.items()}
+    log(
+        f"quadruped segment: {rates['shipped']:.0f} seed-steps/s shipped, "
+        f"{rates['every_step']:.0f} resetting every step"
+    )
+    return {
+        **spec,
+        "segment_steps": config.segment_steps,
+        "segment_s": times,
+        "seed_steps_per_s": rates,
+        "speedup": rates["shipped"] / rates["every_step"],
+    }
+
+
 def dense_flops(sizes: list[int], batch: int) -> int:
     """Multiply-add FLOPs (2 per MAC) of one forward pass of an MLP with layer ``sizes``."""
     return sum(2 * batch * a * b for a, b in zip(sizes[:-1], sizes[1:], strict=False))
@@ -549,6 +602,7 @@ WORKERS = {
     "flops": flops_point,
     "peak": peak_point,
     "env_step": env_step_point,
+    "reset": reset_point,
     "program": program_point,
     "latency": latency_point,
     "profile": profile_point,
@@ -736,6 +790,8 @@ def report(result: dict[str, Any]) -> str:
             )
     if result.get("quadruped"):
         parts.append(quadruped_report(result["quadruped"], update_flops, peak))
+    if result.get("reset"):
+        parts.append(reset_report(result["reset"]))
     if result.get("grid"):
         parts.append(grid_report(result["grid"]))
     if result.get("deploy") and "error" not in result["deploy"]:
@@ -837,6 +893,18 @@ def quadruped_report(section: dict[str, Any], flops: float | None, peak: dict | 
                 "paper methods"
             )
     return "\n".join(lines)
+
+
+def reset_report(point: dict[str, Any]) -> str:
+    """The ``reset`` section's line: the quadruped's segment rate both ways and the ratio."""
+    if "speedup" not in point:
+        return f"\nquadruped reset comparison failed: {point.get('error')}"
+    rates = point["seed_steps_per_s"]
+    return (
+        f"\nquadruped training segment, {point['seeds']} seed(s): {rates['shipped']:.0f} "
+        f"seed-steps/s resetting only where an episode ended, {rates['every_step']:.0f} "
+        f"resetting every seed on every step ({point['speedup']:.2f}x)"
+    )
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -996,6 +1064,8 @@ def run_sections(args: argparse.Namespace) -> dict[str, Any]:
         result["tasks"] = [train(1, 1000 if args.quick else None, task) for task in tasks]
     if "quadruped" in sections:
         result["quadruped"] = quadruped_section(args, train)
+    if "reset" in sections:
+        result["reset"] = reset_section(args)
     if "grid" in sections:
         result["grid"] = grid_section(args)
         cartpole = result["grid"].get("cartpole", {})
@@ -1044,6 +1114,16 @@ def quadruped_section(args: argparse.Namespace, train: Callable[..., dict]) -> d
         "env_step": [measure(dict(steps, batch=b), 1) for b in counts],
         "train": [train(s, 1000 if args.quick else None, "quadruped", **chunk) for s in counts],
     }
+
+
+def reset_section(args: argparse.Namespace) -> dict[str, Any]:
+    """The quadruped's training segment, one seed per device, resetting only where an
+    episode ended (shipped) and every seed on every step, side by side (``reset_point``)."""
+    log("quadruped training segment: resets only where an episode ended, and every step")
+    spec = dict(kind="reset", task="quadruped", seeds=args.devices, rounds=3)
+    if args.quick:
+        spec.update(overrides=dict(episode_length=20, buffer_size=1000), rounds=1)
+    return measure(spec, args.devices)
 
 
 def grid_section(args: argparse.Namespace) -> dict[str, Any]:

@@ -111,6 +111,27 @@ def test_quadruped_report_and_paper_budget():
     assert "the closing evaluation (5 episodes) takes 23% of a chunk" in text
 
 
+@pytest.mark.slow  # two programs compiled and timed (about 20 s): make bench runs it at size
+def test_reset_point_times_both_wrappers_on_a_tiny_run():
+    """The worker behind the ``reset`` section, on a tiny cart-pole run whose episodes end
+    every 20 steps: both programs train and the ratio is of the rates it reports."""
+    small = dict(hidden=(8,), batch_size=8, episode_length=20, buffer_size=200)
+    small.update(segment_target_steps=50)
+    point = bench.reset_point({"task": "cartpole", "seeds": 1, "rounds": 1, "overrides": small})
+    rates = point["seed_steps_per_s"]
+    assert point["segment_steps"] == 50 and set(rates) == {"shipped", "every_step"}
+    assert all(r > 0 for r in rates.values())
+    assert point["speedup"] == rates["shipped"] / rates["every_step"]
+
+
+def test_reset_report_gives_both_rates_and_the_ratio_or_the_failure():
+    rates = {"shipped": 210.0, "every_step": 200.0}
+    text = bench.reset_report({"seeds": 2, "seed_steps_per_s": rates, "speedup": 1.05})
+    assert "2 seed(s): 210 seed-steps/s resetting only where an episode ended" in text
+    assert "200 resetting every seed on every step (1.05x)" in text
+    assert "failed: exit 1" in bench.reset_report({"error": "exit 1"})
+
+
 def test_split_timing_separates_the_evaluation_from_the_segments():
     """The quadruped's evaluation share: the chunk's time and its ``finish`` part, timed on a
     real segmented chunk (a tiny cart-pole one)."""
