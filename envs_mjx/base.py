@@ -231,11 +231,11 @@ def restart_ended(
     """``restart_where(ended, env.reset(reset_rng, params), after)``, computing the reset only
     when it is used: unbatched under ``lax.cond``; vmapped, by a batching rule that resets the
     whole batch, then picks per member, on the steps where some member ended and skips the
-    reset on every other step (plain ``vmap`` would reset every member on every step: an
-    MJX reset costs several per cent of a quadruped training step). The values are the same
-    either way, bit for bit in the cart-pole and quadrotor training programs; XLA compiles a
-    reset in its own branch and may round its arithmetic differently by an ulp (the
-    quadruped's training numbers changed at that level with this rule).
+    reset on every other step (plain ``vmap`` would reset every member on every step, which
+    made the quadruped's training segment 1.09x slower: ``make bench``'s ``reset`` section).
+    The values are the same either way, bit for bit in the cart-pole and quadrotor training
+    programs; XLA compiles a reset in its own branch and may round its arithmetic differently
+    by an ulp (the quadruped's training numbers changed at that level with this rule).
 
     ended: () bool (a leading batch axis under vmap); reset_rng: a PRNG key; after: the
     stepped state; params: the task's params or None."""
@@ -255,7 +255,8 @@ def restart_ended(
             return leaf if is_batched else jnp.broadcast_to(leaf, (axis_size, *jnp.shape(leaf)))
 
         args = jax.tree.map(batched, (ended, reset_rng, after, params), tuple(in_batched))
-        # Under an outer vmap ``any`` is batched too and the cond becomes a select: still exact.
+        # Under an outer vmap ``any`` is batched too and the cond becomes a select: the same
+        # states, to float rounding, with no reset saved.
         out = jax.lax.cond(jnp.any(args[0]), jax.vmap(fresh_where_ended), lambda *_: args[2], *args)
         return out, jax.tree.map(lambda _: True, out)
 
