@@ -336,19 +336,20 @@ def reset_point(spec: dict[str, Any]) -> dict[str, Any]:
 
     overrides = spec.get("overrides", {})
     config = paper_config(spec["task"], "autosafe", seeds=spec["seeds"], **overrides)
-    segments = {}
+    programs, carries = {}, {}
     for name, wrapper in (("shipped", AutoResetWrapper), ("every_step", ResetEveryStep)):
         with mock.patch.object(train_module, "AutoResetWrapper", wrapper):
             parallel = SeedParallel(train_module.make_train(config))
         state = parallel.initial_state()
         sums = parallel.zero_sums(state.step)
-        segment = parallel.segment.lower(state, sums).compile()
-        segments[name] = [segment, *jax.block_until_ready(segment(state, sums))]
-    times: dict[str, list[float]] = {name: [] for name in segments}
+        programs[name] = parallel.segment.lower(state, sums).compile()
+        carries[name] = jax.block_until_ready(programs[name](state, sums))  # untimed warm-up
+    # The segment donates its (state, sums), so each program goes on from its own last output.
+    times: dict[str, list[float]] = {name: [] for name in programs}
     for _ in range(spec["rounds"]):
-        for name, entry in segments.items():
+        for name, program in programs.items():
             start = time.perf_counter()
-            entry[1:] = jax.block_until_ready(entry[0](*entry[1:]))
+            carries[name] = jax.block_until_ready(program(*carries[name]))
             times[name].append(time.perf_counter() - start)
     seed_steps = config.seeds * config.segment_steps
     rates = {name: seed_steps / min(t) for name, t in times.items()}

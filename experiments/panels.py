@@ -208,11 +208,13 @@ def group_state(group: Group, out: Path, kept: Path) -> str:
 
 
 def keep(group: Group, out: Path, kept: Path) -> None:
-    """Copy the group's runs' small files from ``out`` to ``kept`` (``publish_task``)."""
+    """Copy the group's runs' small files from ``out`` to ``kept`` (``publish_task``) and say
+    where they went."""
     from experiments.publish import publish_task
 
     names = run_names(group)
     publish_task(group.task, group_root(out, group), group_root(kept, group), names)
+    print(f"kept {group_root(kept, group) / group.task}: {', '.join(names)}", flush=True)
 
 
 MARGIN = 1.1  # a group fits the time left if its chunks at the kept rate, plus 10 %, do
@@ -266,7 +268,6 @@ def train(
         if state != "finished" and (code := run_in_process(group.argv(out))):
             return code
         keep(group, out, kept)
-        print(f"kept {group_root(kept, group) / group.task}: {', '.join(run_names(group))}")
     return 0
 
 
@@ -345,10 +346,7 @@ def main(argv: list[str] | None = None) -> int:
         print(listing(PLAN, args.out, args.kept))
         return 0
     if args.keep_only:
-        for group in keep_started(PLAN, args.out, args.kept):
-            print(
-                f"kept {group_root(args.kept, group) / group.task}: {', '.join(run_names(group))}"
-            )
+        keep_started(PLAN, args.out, args.kept)
         return 0
     if args.within is not None and not args.within > 0:
         parser.error(f"--within {args.within}: expected a positive number of hours")
