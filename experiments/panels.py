@@ -19,7 +19,8 @@ of ``--list`` names the ``experiments.publish`` command that merges them into
 ``PLAN`` holds the quadrotor's and the quadruped's Figure 4 methods (issue 14, in its order) in
 groups of at most two runs, one per core, each followed by one of issue 18's shorter runs
 (E.6's goals, E.2's and E.3's variants, CBF; 5 seeds each) while those last, so that the two
-fill a sitting.
+fill a sitting; the last short group is the quadruped's AutoSafe without the warm-up (issue 14),
+a variant kept in a root of its own (``seed0-no-warmup``) and not merged into ``docs/results``.
 """
 
 from __future__ import annotations
@@ -37,30 +38,37 @@ DEFAULT_KEPT = Path("docs/results/units")
 @dataclass(frozen=True)
 class Group:
     """One sweep of ``methods`` x seeds ``first`` .. ``first + seeds - 1`` on ``task``, with
-    ``env`` (``key=value`` overrides, the sweep's ``--env``)."""
+    ``env`` (``key=value`` overrides, the sweep's ``--env``). A ``variant`` (a name, with its
+    extra sweep ``options``) trains outside the paper's configuration in a root of its own, so
+    its runs, named like the Figure 4 ones, never meet them."""
 
     task: str
     methods: tuple[str, ...]
     seeds: int
     first: int
     env: tuple[str, ...] = ()
+    variant: str = ""
+    options: tuple[str, ...] = ()
 
     def label(self) -> str:
-        """``task methods seeds first-last env``, e.g. ``cartpole simplex seeds 0-4 x_goal=0.0``."""
+        """``task methods seeds first-last env [variant]``, e.g. ``cartpole simplex seeds 0-4
+        x_goal=0.0``."""
         seeds = f"seeds {self.first}-{self.first + self.seeds - 1}"
-        return " ".join([self.task, ",".join(self.methods), seeds, *self.env])
+        variant = [f"[{self.variant}]"] if self.variant else []
+        return " ".join([self.task, ",".join(self.methods), seeds, *self.env, *variant])
 
     def argv(self, out: Path) -> list[str]:
         """The ``experiments.sweep`` arguments of this group, writing under ``out``."""
         argv = ["--task", self.task, "--methods", ",".join(self.methods)]
         argv += ["--seeds", str(self.seeds), "--seed", str(self.first)]
         argv += [arg for pair in self.env for arg in ("--env", pair)]
-        return [*argv, "--out", str(group_root(out, self)), "--no-plot"]
+        return [*argv, *self.options, "--out", str(group_root(out, self)), "--no-plot"]
 
 
 def group_root(root: Path, group: Group) -> Path:
-    """The output root of ``group`` under ``root`` (``<root>/seed<first>``)."""
-    return root / f"seed{group.first}"
+    """The output root of ``group`` under ``root``: ``<root>/seed<first>``, with
+    ``-<variant>`` for a variant."""
+    return root / (f"seed{group.first}-{group.variant}" if group.variant else f"seed{group.first}")
 
 
 def method_groups(task: str, method: str, partner: str | None = None) -> list[Group]:
@@ -95,7 +103,8 @@ def figure4_groups() -> list[Group]:
 
 def ablation_groups() -> list[Group]:
     """Issue 18's shorter runs in its order, 5 seeds each: E.6 (cart-pole's goal moved; its
-    own goal 0.1 is the Figure 4 runs), E.2 (T scheduled), E.3 (AdaLam's variants), E.5 (CBF)."""
+    own goal 0.1 is the Figure 4 runs), E.2 (T scheduled), E.3 (AdaLam's variants), E.5 (CBF),
+    then issue 14's quadruped AutoSafe without the warm-up (``NO_WARMUP``)."""
     goals = [
         Group("cartpole", (m,), 5, 0, (f"x_goal={goal}",))
         for goal in ("0.0", "0.2", "0.3")
@@ -107,7 +116,20 @@ def ablation_groups() -> list[Group]:
         for task in ("cartpole", "glucose")
         for m in pair
     ]
-    return [*goals, *variants, Group("cartpole", ("cbf",), 5, 0)]
+    return [*goals, *variants, Group("cartpole", ("cbf",), 5, 0), NO_WARMUP]
+
+
+# Issue 14's quadruped remark: AutoSafe's early violations without the warm-up (the Figure 4
+# runs have the default 1000 steps). AutoSafe's learned T ignores training progress, so these
+# 10^5 steps are the Figure 4 runs' first 10^5 but for the warm-up.
+NO_WARMUP = Group(
+    "quadruped",
+    ("autosafe",),
+    5,
+    0,
+    variant="no-warmup",
+    options=("--warmup-steps", "0", "--steps", "100000"),
+)
 
 
 def build_plan() -> list[Group]:
@@ -295,6 +317,8 @@ def publish_commands(plan: list[Group], out: Path, kept: Path) -> list[str]:
     ``docs/results/<task>/`` (and redraws the task's figure)."""
     groups_of: dict[tuple[str, str], list[Group]] = {}
     for group in plan:
+        if group.variant:  # kept where it is: docs/results/<task>/ holds the paper's runs
+            continue
         for name in run_names(group):
             groups_of.setdefault((group.task, name), []).append(group)
     commands = []

@@ -15,8 +15,11 @@ FIGURE4 = ("autosafe", "sac", "simplex", "adalam", "residual", "lyapunov", "lagr
 
 
 def seeds_by_run(plan: list[Group]) -> dict[tuple[str, str], list[int]]:
+    """The seeds of each paper-configuration run of ``plan`` (variants left out)."""
     found: dict[tuple[str, str], list[int]] = {}
     for group in plan:
+        if group.variant:
+            continue
         for name in run_names(group):
             found.setdefault((group.task, name), []).extend(
                 range(group.first, group.first + group.seeds)
@@ -38,12 +41,42 @@ def test_every_run_of_the_plan_gets_seeds_0_to_4_once_from_valid_sweeps():
 
 
 def test_a_group_trains_two_runs_at_most_and_writes_under_its_first_seed():
-    long = [g for g in PLAN if g.task in ("quadrotor", "quadruped")]
+    long = [g for g in PLAN if g.task in ("quadrotor", "quadruped") and not g.variant]
     assert all(len(g.methods) * g.seeds <= 2 for g in long)
+    # the short no-warm-up variant (5 x 10^5) trains fewer seed-steps than a long group
+    assert panels.group_left(panels.NO_WARMUP, Path("out"), Path("kept")) < 2 * 500_000
     group = Group("cartpole", ("autosafe",), 5, 0, ("x_goal=0.2",))
     argv = group.argv(Path("out"))
     assert argv[argv.index("--out") + 1] == str(Path("out") / "seed0")
     assert run_names(group) == ["autosafe@x_goal=0.2"]
+
+
+def test_the_no_warmup_variant_trains_apart_and_is_not_merged(tmp_path):
+    """Issue 14's quadruped AutoSafe without the warm-up: five seeds of 10^5 steps in a root of
+    its own, so its ``autosafe`` runs never meet the Figure 4 ones, and no merge command."""
+    variant = panels.NO_WARMUP
+    assert variant in PLAN and PLAN.index(variant) > PLAN.index(
+        Group("quadruped", ("autosafe",), 2, 2)
+    )
+    (config,) = panels.group_configs(variant)
+    assert (config.task, config.method, config.seeds, config.seed) == (
+        "quadruped",
+        "autosafe",
+        5,
+        0,
+    )
+    assert config.warmup_steps == 0 and config.total_steps == 100_000
+    (paper,) = panels.group_configs(Group("quadruped", ("autosafe",), 2, 0))
+    assert paper.warmup_steps == 1000 and paper.total_steps == 500_000
+    out, kept = tmp_path / "out", tmp_path / "kept"
+    assert group_root(out, variant) == out / "seed0-no-warmup"
+    assert "[no-warmup]" in variant.label()
+    paper_group = Group("quadruped", ("autosafe",), 2, 0)
+    finish(out, variant)
+    panels.keep(variant, out, kept)
+    assert group_state(variant, out, kept) == "kept"
+    assert group_state(paper_group, out, kept) == "new"  # the Figure 4 group is not touched
+    assert panels.publish_commands([variant], out, kept) == []
 
 
 def finish(root: Path, group: Group, done: bool = True) -> None:
