@@ -86,6 +86,9 @@ RULES = [
     "Figure 4 (Simplex): on cart-pole and glucose reproduced when Simplex ties AutoSafe; on the "
     "quadrotor and quadruped reproduced when AutoSafe beats Simplex, contradicted when Simplex "
     "beats AutoSafe.",
+    "Figure 4 (the quadruped's warm-up): over the no-warm-up runs' steps, reproduced when "
+    "AutoSafe with the warm-up has fewer training violations (all seeds) than without it, "
+    "contradicted when it has more, not reproduced when they are equal.",
     f"E.1: Simplex's critic diverges when its final critic loss (mean over seeds) exceeds "
     f"{DIVERGENCE_RATIO:g}x both its own minimum over training and AutoSafe's final critic loss.",
     "E.2: on the quadrotor reproduced when learned T beats the schedule (contradicted when the "
@@ -656,6 +659,9 @@ PAPER = {
     "every baseline, and its training has close to no safety violations (5 seeds).",
     "fig4-simplex": "§6.1: the Simplex hard switch keeps up with AutoSafe on the low-dimensional "
     "cart-pole and glucose tasks but falls far behind it on the quadrotor and quadruped.",
+    "fig4-warmup": "§6.1: on the quadruped AutoSafe occasionally violates early in training, "
+    "while the replay buffer holds little data; a short warm-up before training mitigates it "
+    "(the paper gives no length).",
     "fig5": "§6.2, Figure 5: shifting cart-pole's goal away from the safe controller's "
     "equilibrium raises the learned T, and with it lam(s) inside the envelope drops (shown as "
     "x-theta slices): the agent leans less on a safe controller that serves the task badly.",
@@ -774,11 +780,60 @@ def simplex_check(task: str, runs: dict[str, Run]) -> Check:
     return Check(claim, verdict, reason)
 
 
+WARMUP_CLAIM = "A short warm-up before training mitigates AutoSafe's early violations."
+
+
+def violations_until(run: Run, steps: int) -> list[int] | None:
+    """Per seed, the training episodes ended by a violation in the first ``steps`` env steps
+    (the cumulative count at the chunk ending there); None when no chunk ends there."""
+    at = np.flatnonzero(run.curves["step"][0] == steps)
+    if not at.size:
+        return None
+    return [int(v) for v in run.curves["train_violations"][:, at[0]]]
+
+
+def no_warmup_dir(results: Path) -> Path:
+    """Where ``make panels`` keeps the quadruped's AutoSafe without the warm-up."""
+    from experiments.panels import NO_WARMUP, group_root
+
+    return group_root(results / "units", NO_WARMUP) / NO_WARMUP.task / "autosafe"
+
+
+def warmup_check(results: Path, with_warmup: Run | None) -> tuple[Check, list[Missing]]:
+    """§6.1's quadruped remark: AutoSafe's training violations with the warm-up (the Figure 4
+    run) and without it (``no_warmup_dir``), over the steps the no-warm-up runs trained."""
+    from experiments.panels import NO_WARMUP
+
+    without = load_run(no_warmup_dir(results)) if no_warmup_dir(results).is_dir() else None
+    command = "python -m experiments.sweep " + " ".join(NO_WARMUP.argv(Path("runs/panels")))
+    missing = [] if without else [Missing("the quadruped's AutoSafe without the warm-up", command)]
+    if with_warmup is None or without is None:
+        absent = "the Figure 4 AutoSafe run" if with_warmup is None else "the no-warm-up runs"
+        return missing_check(WARMUP_CLAIM, f"no data: {absent} on the quadruped"), missing
+    steps = int(without.curves["step"][0, -1])
+    counts = violations_until(with_warmup, steps)
+    if counts is None:
+        why = f"the Figure 4 AutoSafe run has no chunk ending at step {steps_text(steps)}"
+        return missing_check(WARMUP_CLAIM, why), missing
+    bare = violations_until(without, steps) or []
+    verdict = "reproduced" if sum(counts) < sum(bare) else "not reproduced"
+    verdict = "contradicted" if sum(counts) > sum(bare) else verdict
+    warmup = with_warmup.config.get("warmup_steps", "?")
+    reason = (
+        f"In the first {steps_text(steps)} steps: {violations_text(sum(counts), counts)} "
+        f"training violations with our warm-up of {warmup} steps (ours; Figure 4's runs), "
+        f"{violations_text(sum(bare), bare)} without it ({without.seeds} seeds)."
+    )
+    return Check(WARMUP_CLAIM, verdict, reason), missing
+
+
 def figure4_section(results: Path, task: str) -> Section:
-    """Figure 4's panel for ``task`` with §6.1's two claims about it."""
+    """Figure 4's panel for ``task`` with §6.1's two claims about it (three on the quadruped:
+    its warm-up remark too)."""
     label = TASK_LABELS[task]
     runs = plain_runs(load_task(results, task), FIGURE4_METHODS)
     claims = (PAPER["fig4"], PAPER["fig4-simplex"])
+    claims += (PAPER["fig4-warmup"],) if task == "quadruped" else ()
     title = f"Figure 4, {label}: return and training violations"
     absent = tuple(m for m in FIGURE4_METHODS if m not in runs)
     missing = (
@@ -791,9 +846,13 @@ def figure4_section(results: Path, task: str) -> Section:
         if absent
         else []
     )
+    extra: list[Check] = []
+    if task == "quadruped":
+        check, lacking = warmup_check(results, runs.get("autosafe"))
+        extra, missing = [check], missing + lacking
     if "autosafe" not in runs or len(runs) < 2:
         why = f"no AutoSafe run beside a baseline under {task}/"
-        checks = [missing_check(c, why) for c in (FIGURE4_CLAIM, simplex_claim(task))]
+        checks = [missing_check(c, why) for c in (FIGURE4_CLAIM, simplex_claim(task))] + extra
         pilot = results / "pilot" / task
         notes = (
             [
@@ -806,7 +865,7 @@ def figure4_section(results: Path, task: str) -> Section:
         return Section(
             f"fig4-{task}", title, " ".join(claims), checks, notes=notes, missing=missing
         )
-    checks = [autosafe_best_check(runs), simplex_check(task, runs)]
+    checks = [autosafe_best_check(runs), simplex_check(task, runs), *extra]
     return Section(
         f"fig4-{task}",
         title,

@@ -3,8 +3,10 @@ claim, embeds its figures, shows the fixture's numbers, flips its verdicts when 
 what is missing and references nothing outside itself."""
 
 import base64
+import html
 import json
 import re
+import shutil
 from pathlib import Path
 
 import pytest
@@ -226,3 +228,34 @@ def test_the_conflict_check_names_only_the_goals_it_lacks():
     assert conflict_check({}).reason == "no AutoSafe run at x_goal = 0 or 0.3"
     only_near = conflict_check({0.0: None})  # the run itself is not read before both exist
     assert only_near.verdict == "missing" and only_near.reason == "no AutoSafe run at x_goal = 0.3"
+
+
+def test_the_quadruped_warmup_remark_compares_the_runs_with_and_without_it(tmp_path):
+    """§6.1's quadruped remark: AutoSafe's violations in the steps the no-warm-up runs trained,
+    with the warm-up (the Figure 4 run) against without (kept by ``make panels``); missing,
+    with the command, until the no-warm-up runs exist."""
+    from experiments.report import WARMUP_CLAIM, no_warmup_dir
+
+    results = tmp_path / "results"
+    returns = [[100, 300, 400], [120, 320, 410]]
+    write_run(
+        results, "quadruped", "autosafe", eval_return=returns, train_violations=[[0, 1, 1]] * 2
+    )
+    write_run(results, "quadruped", "sac", eval_return=returns, train_violations=[[0, 3, 5]] * 2)
+    row = 'data-verdict="{}"><td>' + html.escape(WARMUP_CLAIM)
+    page = build(results, tmp_path)
+    assert row.format("missing") in section(page, "fig4-quadruped")
+    assert "--warmup-steps 0 --steps 100000" in section(page, "missing")
+
+    without = no_warmup_dir(results)
+    assert without == results / "units" / "seed0-no-warmup" / "quadruped" / "autosafe"
+    write_run(without.parents[1], "quadruped", "autosafe", eval_return=returns,
+              train_violations=[[1, 2, 2], [0, 1, 2]])  # fmt: skip
+    fig4 = section(build(results, tmp_path), "fig4-quadruped")
+    assert row.format("reproduced") in fig4  # 2 with the warm-up, 4 without
+    assert "2 (1, 1) training violations with our warm-up" in fig4
+
+    shutil.rmtree(without)
+    write_run(without.parents[1], "quadruped", "autosafe", eval_return=returns,
+              train_violations=[[0, 0, 0]] * 2)  # fmt: skip
+    assert row.format("contradicted") in section(build(results, tmp_path), "fig4-quadruped")
