@@ -796,7 +796,7 @@ def no_warmup_dir(results: Path) -> Path:
     """Where ``make panels`` keeps the quadruped's AutoSafe without the warm-up."""
     from experiments.panels import NO_WARMUP, group_root
 
-    return group_root(results / "units", NO_WARMUP) / NO_WARMUP.task / "autosafe"
+    return group_root(results / "units", NO_WARMUP) / NO_WARMUP.task / NO_WARMUP.methods[0]
 
 
 def warmup_check(results: Path, with_warmup: Run | None) -> tuple[Check, list[Missing]]:
@@ -804,7 +804,8 @@ def warmup_check(results: Path, with_warmup: Run | None) -> tuple[Check, list[Mi
     run) and without it (``no_warmup_dir``), over the steps the no-warm-up runs trained."""
     from experiments.panels import NO_WARMUP
 
-    without = load_run(no_warmup_dir(results)) if no_warmup_dir(results).is_dir() else None
+    run_dir = no_warmup_dir(results)
+    without = load_run(run_dir) if (run_dir / "metrics.jsonl").is_file() else None
     command = "python -m experiments.sweep " + " ".join(NO_WARMUP.argv(Path("runs/panels")))
     missing = [] if without else [Missing("the quadruped's AutoSafe without the warm-up", command)]
     if with_warmup is None or without is None:
@@ -815,7 +816,7 @@ def warmup_check(results: Path, with_warmup: Run | None) -> tuple[Check, list[Mi
     if counts is None:
         why = f"the Figure 4 AutoSafe run has no chunk ending at step {steps_text(steps)}"
         return missing_check(WARMUP_CLAIM, why), missing
-    bare = violations_until(without, steps) or []
+    bare = violations_until(without, steps)
     verdict = "reproduced" if sum(counts) < sum(bare) else "not reproduced"
     verdict = "contradicted" if sum(counts) > sum(bare) else verdict
     warmup = with_warmup.config.get("warmup_steps", "?")
