@@ -6,6 +6,7 @@ import dataclasses
 from typing import Any
 
 WARMUP_ACTIONS = ("uniform", "policy")
+MATMUL_DTYPES = ("float32", "bfloat16")  # networks.hidden_dot_general
 
 
 @dataclasses.dataclass(frozen=True)
@@ -28,6 +29,9 @@ class TrainConfig:
     critic_lr: float = 3e-4  # Adam (Table 1)
     tau: float = 0.005  # Polyak target smoothing (Table 1)
     hidden: tuple[int, ...] = (256, 256)  # MLP widths, ReLU (Table 1)
+    # The hidden layers' products: "float32", or "bfloat16" operands accumulated in float32
+    # (parameters, activations and gradients stay float32; networks.bf16_dot). Ours, for speed.
+    matmul_dtype: str = "float32"
     batch_size: int = 128  # (Table 1)
     alpha: float = 0.1  # entropy coefficient, fixed per task (Table 2)
     autotune_alpha: bool = False  # learn alpha towards target_entropy instead
@@ -100,6 +104,10 @@ class TrainConfig:
         if self.warmup_actions not in WARMUP_ACTIONS:
             raise ValueError(
                 f"warmup_actions must be one of {WARMUP_ACTIONS}, got {self.warmup_actions!r}"
+            )
+        if self.matmul_dtype not in MATMUL_DTYPES:
+            raise ValueError(
+                f"matmul_dtype must be one of {MATMUL_DTYPES}, got {self.matmul_dtype!r}"
             )
         if not 0.0 < self.t_min < self.t_max:
             raise ValueError(f"need 0 < t_min < t_max, got {self.t_min}, {self.t_max}")

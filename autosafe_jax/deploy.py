@@ -168,7 +168,9 @@ def export_arrays(config: Any, params: Any, method_state: Any = None) -> dict[st
         features = method.observe(jnp.zeros((1,)), state, jnp.float32(1.0))
         arrays["lam"] = features[-1]
     meta = {"method": config.method, "task": config.task, "trunk_layers": len(trunk)}
-    actor = Actor(hidden=config.hidden, action_size=int(c.low.shape[0]))
+    actor = Actor(
+        hidden=config.hidden, matmul_dtype=config.matmul_dtype, action_size=int(c.low.shape[0])
+    )
     meta.update(t_min=c.t_min, t_max=c.t_max, config=config.to_dict())
     meta.update(log_std_min=actor.log_std_min, log_std_max=actor.log_std_max)
     out = {k: np.asarray(v, np.float32) for k, v in arrays.items()}

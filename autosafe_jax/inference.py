@@ -43,7 +43,9 @@ def make_policy(
     """
     method = method_of(config)
     env, constants = build_task(config, method.needs_envelope)
-    actor = Actor(hidden=config.hidden, action_size=int(env.action_size))
+    actor = Actor(
+        hidden=config.hidden, matmul_dtype=config.matmul_dtype, action_size=int(env.action_size)
+    )
     state = method.init_state() if method_state is None else method_state
 
     def policy(
@@ -126,7 +128,9 @@ def load_policy(run_dir: str | Path, seed_index: int = 0) -> LoadedPolicy:
     env = make_env(config)
     manager = ocp.CheckpointManager((run_dir / "checkpoints").absolute())
     step = newest_verified_step(manager)
-    actor = Actor(hidden=config.hidden, action_size=int(env.action_size))
+    actor = Actor(
+        hidden=config.hidden, matmul_dtype=config.matmul_dtype, action_size=int(env.action_size)
+    )
     obs_size = int(env.observation_size) + method.obs_extra
     one = jax.eval_shape(actor.init, jax.random.PRNGKey(0), jnp.zeros(obs_size))
     # The checkpoint stores every (padded) seed; the metadata says how many.

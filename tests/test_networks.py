@@ -1,0 +1,99 @@
+"""The networks' bfloat16 products (``matmul_dtype``): the product and its gradients against
+float32, the parameter layout both precisions share, the config's check, and a training run."""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from autosafe_jax.config import TrainConfig, smoke_config
+from autosafe_jax.networks import Actor, TwinCritic, bf16_dot
+
+
+def relative_error(a: jax.Array, b: jax.Array) -> float:
+    return float(jnp.linalg.norm(a - b) / jnp.linalg.norm(b))
+
+
+def test_bf16_dot_is_the_product_of_bfloat16_operands_accumulated_in_float32():
+    kx, kw = jax.random.split(jax.random.PRNGKey(0))
+    x = jax.random.normal(kx, (3, 64, 48))
+    w = jax.random.normal(kw, (48, 32))
+    out = bf16_dot(x, w)
+    assert out.dtype == jnp.float32 and out.shape == (3, 64, 32)
+    rounded = x.astype(jnp.bfloat16).astype(jnp.float32) @ w.astype(jnp.bfloat16).astype(
+        jnp.float32
+    )
+    np.testing.assert_allclose(out, rounded, rtol=1e-5, atol=1e-5)
+    # Not the float32 product: bfloat16 keeps 8 bits of mantissa.
+    assert 1e-4 < relative_error(out, x @ w) < 1e-2
+
+
+def test_bf16_dot_gradients_follow_the_float32_ones_in_float32():
+    kx, kw, kg = jax.random.split(jax.random.PRNGKey(1), 3)
+    x = jax.random.normal(kx, (2, 64, 48))
+    w = jax.random.normal(kw, (48, 32))
+    g = jax.random.normal(kg, (2, 64, 32))
+
+    def loss(dot, x, w, g):
+        return jnp.sum(dot(x, w) * g)
+
+    dx, dw = jax.grad(lambda x, w: loss(bf16_dot, x, w, g), argnums=(0, 1))(x, w)
+    ref_dx, ref_dw = jax.grad(lambda x, w: loss(jnp.matmul, x, w, g), argnums=(0, 1))(x, w)
+    assert dx.dtype == dw.dtype == jnp.float32
+    assert relative_error(dx, ref_dx) < 1e-2 and relative_error(dw, ref_dw) < 1e-2
+    # Under vmap (the seeds' and the twins' axes) each instance gets its own weight gradient.
+    per_net = jax.vmap(jax.grad(lambda w, x, g: loss(bf16_dot, x, w, g)), in_axes=(None, 0, 0))
+    np.testing.assert_allclose(per_net(w, x, g).sum(0), dw, rtol=1e-4, atol=1e-3)
+
+
+def test_both_precisions_share_the_parameter_layout_and_nearly_the_outputs():
+    obs, action = jnp.ones((5, 7)) * 0.3, jnp.ones((5, 2)) * -0.2
+    for make in (
+        lambda dtype: Actor(hidden=(64, 64), action_size=2, matmul_dtype=dtype),
+        lambda dtype: TwinCritic(hidden=(64, 64), matmul_dtype=dtype),
+    ):
+        plain, bf16 = make("float32"), make("bfloat16")
+        args = (obs,) if isinstance(plain, Actor) else (obs, action)
+        params = plain.init(jax.random.PRNGKey(2), *args)
+        shapes = jax.tree.map(jnp.shape, bf16.init(jax.random.PRNGKey(2), *args))
+        assert shapes == jax.tree.map(jnp.shape, params)  # checkpoints load either way
+        for a, b in zip(
+            jax.tree.leaves(plain.apply(params, *args)),
+            jax.tree.leaves(bf16.apply(params, *args)),
+            strict=True,
+        ):
+            assert b.dtype == jnp.float32
+            np.testing.assert_allclose(a, b, rtol=0.05, atol=0.05)
+            assert not np.array_equal(a, b)
+
+
+def test_an_unknown_matmul_dtype_is_named():
+    with pytest.raises(ValueError, match="matmul_dtype must be one of .*got 'float16'"):
+        TrainConfig(matmul_dtype="float16")
+    with pytest.raises(ValueError, match="matmul_dtype must be one of .*got 'int8'"):
+        Actor(hidden=(4,), action_size=1, matmul_dtype="int8").init(
+            jax.random.PRNGKey(0), jnp.zeros(3)
+        )
+
+
+def test_the_sweep_option_names_the_run():
+    from experiments.sweep import build_parser, run_name, sweep_config
+
+    args = build_parser().parse_args(["--task", "cartpole", "--set", "matmul_dtype=bfloat16"])
+    config = sweep_config(args, "autosafe")
+    assert config.matmul_dtype == "bfloat16" and config.to_dict()["matmul_dtype"] == "bfloat16"
+    assert run_name(config) == "autosafe@bfloat16"
+
+
+def test_a_bfloat16_run_trains_finite_repeats_and_differs_from_float32(tmp_path):
+    from autosafe_jax.runner import run
+
+    config = smoke_config("cartpole", "autosafe", total_steps=200, matmul_dtype="bfloat16")
+    first = run(config, tmp_path / "a", log=lambda _: None)
+    assert run(config, tmp_path / "b", log=lambda _: None) == first
+    plain = run(smoke_config("cartpole", "autosafe", total_steps=200), tmp_path / "c", log=print)
+    losses = [row["critic_loss"] for row in first]
+    assert np.all(np.isfinite(losses))
+    assert losses != [row["critic_loss"] for row in plain]
