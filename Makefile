@@ -16,7 +16,7 @@ CLUSTER ?=
 # --devices defaults to the same 2).
 HOST_DEVICES ?= --xla_force_host_platform_device_count=2
 
-.PHONY: install test lint sweep panels plot publish report bench bench-gpu bench-peer deploy-demo mismatch envelopes verify-envelopes show clean
+.PHONY: install test lint sweep panels plot publish report bench bench-precision bench-gpu bench-peer deploy-demo mismatch envelopes verify-envelopes show clean
 
 install: $(STAMP)
 
@@ -60,6 +60,11 @@ report: $(STAMP)
 
 bench: $(STAMP)
 	XLA_FLAGS="$(HOST_DEVICES) $(XLA_FLAGS)" $(PY) -m experiments.bench
+
+# float32 against bfloat16 products (TrainConfig.matmul_dtype), side by side: cart-pole and the
+# quadrotor, one program of two seeds each, and the layer chain (docs/bench/precision.json).
+bench-precision: $(STAMP)
+	XLA_FLAGS="$(HOST_DEVICES) $(XLA_FLAGS)" $(PY) -m experiments.bench --only precision --out docs/bench/precision.json
 
 # The grid on one GPU (experiments/bench_gpu.py -> docs/bench/gpu.json), on the GPU machine's
 # own jax (jax 0.11 + CUDA; brax and mujoco not needed): .venv's python where there is one,

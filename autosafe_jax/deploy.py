@@ -184,13 +184,16 @@ OUTPUTS = ("action", "lam", "T", "risk", "a_theta", "a_safe")  # the ONNX graph'
 def deterministic_outputs(config: Any, params: Any, method_state: Any = None) -> Any:
     """The JAX policy's deterministic path as ``f(obs (B, d), safety_state (B, n))`` returning
     the ``OUTPUTS`` tuple (action (B, m), lam (B,), T (B,), risk (B,), a_theta (B, m),
-    a_safe (B, m)): what both exports reproduce. Needs JAX."""
+    a_safe (B, m)): what both exports reproduce. Float32 products whatever
+    ``config.matmul_dtype`` trained with: the exports are float32 graphs. Needs JAX."""
+    import dataclasses
+
     import jax
     import jax.numpy as jnp
 
     from autosafe_jax.inference import make_policy
 
-    fn, _, _ = make_policy(config, method_state)
+    fn, _, _ = make_policy(dataclasses.replace(config, matmul_dtype="float32"), method_state)
 
     def outputs(obs: Any, safety_state: Any) -> tuple:
         action, extras = fn(params, obs, safety_state, jax.random.PRNGKey(0), True)

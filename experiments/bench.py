@@ -19,8 +19,9 @@ alone), ``profile`` (XLA's per-op profile of one update by kind: ``experiments.p
 environments; the training loop for 1 and ``--seeds`` seeds at the sweep's 10^4-step chunk,
 with its closing evaluation of five 750-step episodes timed apart; and what the paper's
 budget takes), ``reset`` (the quadruped's training segment resetting only where an
-episode ended, as shipped, beside resetting every seed on every step), ``grid`` and
-``deploy``.
+episode ended, as shipped, beside resetting every seed on every step), ``grid``,
+``precision`` (one program of ``--method`` per task with float32 and with bfloat16 products,
+``TrainConfig.matmul_dtype``, side by side, and the layer chain in both) and ``deploy``.
 """
 
 from __future__ import annotations
@@ -53,6 +54,7 @@ SECTIONS = (
     "quadruped",
     "reset",
     "grid",
+    "precision",
     "deploy",
 )
 PAPER_METHODS = "autosafe,sac,simplex,adalam,residual,lyapunov,lagrangian"
@@ -220,6 +222,7 @@ def program_point(spec: dict[str, Any]) -> dict[str, Any]:
     overrides = dict(seeds=spec["seeds"], chunk_steps=chunk, total_steps=chunk * chunks)
     if spec.get("buffer_size"):
         overrides["buffer_size"] = spec["buffer_size"]
+    overrides["matmul_dtype"] = spec.get("matmul_dtype", "float32")
     configs = [paper_config(spec["task"], m, **overrides) for m in spec["methods"]]
     if len(configs) == 1:
         parallel = SeedParallel(make_train(configs[0]))
@@ -492,16 +495,23 @@ def matmul_rate(kind: str, devices: int, reps: int, stack: int = 8) -> float:
 CHAIN_LAYERS, CHAIN_WIDTH, CHAIN_BATCH = 6, 256, 128  # the layer chain of the peak section
 
 
-def chain_rate(devices: int, runs_per_device: int, reps: int) -> float:
+def chain_rate(
+    devices: int, runs_per_device: int, reps: int, matmul_dtype: str = "float32"
+) -> float:
     """GFLOP/s of a plain chain of ``CHAIN_LAYERS`` dense ReLU layers (256x256, batch 128),
     forward and backward with a gradient step, ``reps`` steps in a scan, vmapped over
     ``runs_per_device`` independent weight sets per device, on ``devices`` devices at once:
     the update's big products without anything else. FLOPs counted by hand: per step and run,
-    each layer's forward and weight gradient, and the input gradient of all but the first."""
+    each layer's forward and weight gradient, and the input gradient of all but the first.
+    ``matmul_dtype`` "bfloat16": the products of ``networks.bf16_dot``."""
     import jax
     import jax.numpy as jnp
     import numpy as np
     from jax.sharding import Mesh, PartitionSpec
+
+    from autosafe_jax.networks import bf16_dot
+
+    dot = bf16_dot if matmul_dtype == "bfloat16" else jnp.matmul
 
     shape = (devices, runs_per_device, CHAIN_LAYERS, CHAIN_WIDTH, CHAIN_WIDTH)
     weights = jax.random.normal(jax.random.PRNGKey(0), shape, jnp.float32) / 16.0
@@ -510,7 +520,7 @@ def chain_rate(devices: int, runs_per_device: int, reps: int) -> float:
     def loss(w):
         h = x
         for layer in range(CHAIN_LAYERS):
-            h = jax.nn.relu(h @ w[layer])
+            h = jax.nn.relu(dot(h, w[layer]))
         return jnp.mean(h**2)
 
     def train(w):
@@ -519,7 +529,9 @@ def chain_rate(devices: int, runs_per_device: int, reps: int) -> float:
 
     per_device = lambda w: jax.vmap(train)(w[0])[None]  # noqa: E731
     mesh, spec = Mesh(np.array(jax.devices()[:devices]), ("d",)), PartitionSpec("d")
-    fn = jax.jit(jax.shard_map(per_device, mesh=mesh, in_specs=spec, out_specs=spec))
+    fn = jax.jit(
+        jax.shard_map(per_device, mesh=mesh, in_specs=spec, out_specs=spec, check_vma=False)
+    )
     compiled = fn.lower(weights).compile()
     jax.block_until_ready(compiled(weights))
     best = min(_timed(lambda: compiled(weights)) for _ in range(3))
@@ -551,6 +563,19 @@ def peak_point(spec: dict[str, Any]) -> dict[str, Any]:
             + ", ".join(f"{v:.1f} ({r} per device)" for r, v in chain.items())
         )
     return {**spec, "by_devices": results}
+
+
+def chain_point(spec: dict[str, Any]) -> dict[str, Any]:
+    """The layer chain (``chain_rate``, one run per device, every device) in each of
+    ``spec["dtypes"]``: GFLOP/s by matmul dtype."""
+    import jax
+
+    rates = {
+        dtype: chain_rate(jax.device_count(), 1, spec["chain_reps"], dtype)
+        for dtype in spec["dtypes"]
+    }
+    log("layer chain: " + ", ".join(f"{d} {r:.1f} GFLOP/s" for d, r in rates.items()))
+    return {**spec, "chain_gflops": rates}
 
 
 def action_latencies(policy: Any, obs: np.ndarray, e: np.ndarray, calls: int) -> np.ndarray:
@@ -605,6 +630,7 @@ WORKERS = {
     "env_step": env_step_point,
     "reset": reset_point,
     "program": program_point,
+    "chain": chain_point,
     "latency": latency_point,
     "profile": profile_point,
     "alternatives": alternatives_point,
@@ -795,6 +821,8 @@ def report(result: dict[str, Any]) -> str:
         parts.append(reset_report(result["reset"]))
     if result.get("grid"):
         parts.append(grid_report(result["grid"]))
+    if result.get("precision"):
+        parts.append(precision_report(result["precision"]))
     if result.get("deploy") and "error" not in result["deploy"]:
         parts.append(deploy_report(result["deploy"]))
     return "\n".join(parts)
@@ -1001,6 +1029,18 @@ def add_section_options(parser: argparse.ArgumentParser) -> None:
         "--grid-seeds", type=int, default=5, help="seeds per method in the grid section"
     )
     parser.add_argument(
+        "--precision-tasks",
+        default="cartpole,quadrotor",
+        help="tasks of the float32-vs-bfloat16 section (default cartpole,quadrotor)",
+    )
+    parser.add_argument(
+        "--precision-seeds",
+        type=int,
+        default=2,
+        help="seeds of the precision section's programs (default 2: one per core, as the "
+        "panels' groups)",
+    )
+    parser.add_argument(
         "--latency-calls", type=int, default=20_000, help="timed calls per runtime (deploy)"
     )
     parser.add_argument("--worker", default=None, help=argparse.SUPPRESS)
@@ -1015,6 +1055,7 @@ def apply_quick(args: argparse.Namespace) -> None:
     args.chain_reps, args.chain_runs, args.profile_reps = 2, "1,2", 5
     args.quadruped_chunk_steps, args.env_steps = 100, 20
     args.grid_tasks, args.grid_methods, args.grid_seeds = "cartpole", "autosafe,sac", 2
+    args.precision_tasks = "cartpole"
     args.latency_calls = 200
 
 
@@ -1072,6 +1113,8 @@ def run_sections(args: argparse.Namespace) -> dict[str, Any]:
         cartpole = result["grid"].get("cartpole", {})
         for key in ("grid_seed_steps_per_s", "single_seed_steps_per_s", "grid_speedup"):
             result[key] = cartpole.get(key)
+    if "precision" in sections:
+        result["precision"] = precision_section(args)
     if "deploy" in sections:
         log("deployment: per-action latency of the exported policy on one core")
         spec = dict(kind="latency", task="cartpole", method="autosafe", calls=args.latency_calls)
@@ -1156,6 +1199,72 @@ def grid_section(args: argparse.Namespace) -> dict[str, Any]:
             rate = out[task]["grid_seed_steps_per_s"]
             out[task]["panel_hours"] = QUADROTOR_PANEL_SEED_STEPS / rate / 3600
     return out
+
+
+MATMUL_DTYPES = ("float32", "bfloat16")  # the precision section's, in TrainConfig's names
+
+
+def update_matmul_flops(task: str, method: str) -> float:
+    """``analytic_update_flops`` of ``task``/``method`` at its paper sizes."""
+    from autosafe_jax.config import paper_config
+    from autosafe_jax.methods import method_of
+    from autosafe_jax.tasks import make_env
+
+    config = paper_config(task, method)
+    env = make_env(config)
+    obs = int(env.observation_size) + method_of(config).obs_extra
+    act = int(env.action_size)
+    return analytic_update_flops(obs, act, config.hidden, config.batch_size)
+
+
+def precision_section(args: argparse.Namespace) -> dict[str, Any]:
+    """Per task, one program of ``--method`` x ``--precision-seeds`` with float32 and with
+    bfloat16 products side by side in this run, their ratio and the loop's matmul GFLOP/s
+    (seed-steps/s x the update's analytic FLOPs), and the layer chain in both dtypes."""
+    out: dict[str, Any] = {"tasks": {}}
+    for task in args.precision_tasks.split(","):
+        flops = update_matmul_flops(task, args.method)
+        points = {}
+        for dtype in MATMUL_DTYPES:
+            log(f"precision: {task}/{args.method} x {args.precision_seeds} with {dtype} products")
+            spec = dict(
+                kind="program",
+                task=task,
+                methods=[args.method],
+                seeds=args.precision_seeds,
+                chunk_steps=args.chunk_steps,
+                warm_chunks=args.warm_chunks,
+                timed_chunks=args.timed_chunks,
+                buffer_size=1000 if args.quick else None,
+                matmul_dtype=dtype,
+            )
+            point = measure(spec, args.devices)
+            rate = point.get("seed_steps_per_s")
+            points[dtype] = {**point, "loop_gflops": rate * flops / 1e9 if rate else None}
+        rates = [points[d].get("seed_steps_per_s") for d in MATMUL_DTYPES]
+        speedup = rates[1] / rates[0] if all(rates) else None
+        out["tasks"][task] = {**points, "update_matmul_flops": flops, "speedup": speedup}
+    log("precision: the layer chain in both dtypes")
+    spec = dict(kind="chain", chain_reps=args.chain_reps, dtypes=list(MATMUL_DTYPES))
+    out["chain_gflops"] = measure(spec, args.devices).get("chain_gflops")
+    return out
+
+
+def precision_report(section: dict[str, Any]) -> str:
+    """The precision rows: seed-steps/s and loop GFLOP/s per dtype, the ratio, the chain."""
+    rows = []
+    for task, numbers in section["tasks"].items():
+        for dtype in MATMUL_DTYPES:
+            point = numbers[dtype]
+            rows.append(
+                [task, dtype, point.get("seeds"), point.get("compile_s")]
+                + [point.get("seed_steps_per_s"), point.get("loop_gflops")]
+            )
+        rows.append([task, "bfloat16 / float32", "", "", numbers["speedup"], ""])
+    headers = ["task", "products", "seeds", "compile s", "seed-steps/s", "loop GFLOP/s"]
+    chain = section.get("chain_gflops") or {}
+    tail = ", ".join(f"{d} {r:.1f}" for d, r in chain.items())
+    return "\nprecision:\n" + format_table(headers, rows) + f"\nlayer chain GFLOP/s: {tail}"
 
 
 def machine_meta(args: argparse.Namespace) -> dict[str, Any]:

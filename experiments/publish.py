@@ -531,6 +531,91 @@ def peak_kind(root: Path) -> str:
     return table(header + [f"layer chain, {r} run(s)/device" for r in runs], rows)
 
 
+PRODUCTS = ("float32", "bfloat16")  # TrainConfig.matmul_dtype's values, as the tables name them
+
+
+def precision_kind(root: Path) -> str:
+    """``make bench-precision``'s rows (``root/precision.json``): per task, one program with
+    float32 and with bfloat16 products side by side, the loop's matmul GFLOP/s, the layer
+    chain's in the same dtype, the hours of the task's Figure 4 panel (7 methods x 5 seeds at
+    its paper budget) at that rate, and the ratios."""
+    from autosafe_jax.config import paper_config
+
+    section = json.loads((root / "precision.json").read_text())["precision"]
+    chain = section.get("chain_gflops") or {}
+    rows = []
+    for task, numbers in section["tasks"].items():
+        panel = 7 * 5 * paper_config(task).total_steps
+        for dtype in PRODUCTS:
+            point = numbers[dtype]
+            rate = point["seed_steps_per_s"]
+            rows.append(
+                [task, dtype, str(point["seeds"]), f"{rate:.0f}", f"{point['loop_gflops']:.0f}"]
+                + [f"{chain[dtype]:.0f}" if dtype in chain else "—", f"{panel / rate / 3600:.1f}"]
+            )
+        ratio = chain["bfloat16"] / chain["float32"] if len(chain) == 2 else None
+        rows.append(
+            [task, "bfloat16 / float32", "", f"{numbers['speedup']:.2f}x", ""]
+            + [f"{ratio:.2f}x" if ratio else "—", ""]
+        )
+    header = ["task", "products", "seeds (one program)", "seed-steps/s", "loop matmul GFLOP/s"]
+    return table(header + ["layer chain GFLOP/s", "Figure 4 panel at this rate, h"], rows)
+
+
+def within(value: float, values: list[float]) -> str:
+    """``yes`` when ``value`` lies in [min, max] of ``values``, else ``no``."""
+    return "yes" if min(values) <= value <= max(values) else "no"
+
+
+def precision_check_kind(root: Path) -> str:
+    """The learning check of bfloat16 products: every ``<task>/<method>@bfloat16`` run under
+    ``root`` beside its float32 run in ``root.parent/<task>/<method>`` (the Figure 4 one):
+    ``precision_rows`` for each pair."""
+    rows = []
+    for run_dir in sorted(root.glob("*/*@bfloat16")):
+        plain = root.parent / run_dir.parent.name / run_dir.name.removesuffix("@bfloat16")
+        rows += precision_rows(plain, run_dir)
+    if not rows:
+        raise ValueError(f"no <task>/<method>@bfloat16 run under {root}")
+    header = ["run", "products", "seeds x steps", "final eval return (mean ± s.e.)"]
+    return table(header + ["per-seed range", "training violations"], rows)
+
+
+def precision_rows(plain: Path, bf16: Path) -> list[list[str]]:
+    """A float32 run and its bfloat16 twin: final return (mean, per-seed range) and
+    violations of each, then whether the bfloat16 run's mean return and mean violations per
+    seed lie in the float32 seeds' range; it also names any configuration field the two
+    differ in besides ``matmul_dtype``, and says when the bfloat16 run is unfinished."""
+    from autosafe_jax.config import TrainConfig
+
+    ref, new = summarise(plain), summarise(bf16)
+    configs = [
+        TrainConfig.from_dict(json.loads((d / "config.json").read_text())) for d in (plain, bf16)
+    ]
+    other = [f for f in configs[0].differences(configs[1]) if f != "matmul_dtype"]
+    places = decimals([ref["final_return"], new["final_return"]])
+    name = f"{plain.parent.name}/{LABELS.get(plain.name, plain.name)}"
+    rows = []
+    for dtype, n in zip(PRODUCTS, (ref, new), strict=True):
+        finals = n["final_returns"]
+        rows.append(
+            [name, dtype if n["finished"] else f"{dtype} (unfinished)"]
+            + [f"{n['seeds']} x {steps_text(n['steps'])}"]
+            + [mean_se(n["final_return"], n["final_return_se"], n["seeds"], places)]
+            + [f"{number(min(finals), places)} – {number(max(finals), places)}"]
+            + [violations_text(n["violations"], n["violations_per_seed"])]
+        )
+    per_seed = [float(v) for v in ref["violations_per_seed"]]
+    note = f"; the configurations also differ in {', '.join(other)}" if other else ""
+    verdict = [
+        "",
+        "bfloat16 within float32's seeds",
+        "",
+        within(new["final_return"], ref["final_returns"]),
+    ]
+    return rows + [verdict + ["", within(new["violations"] / new["seeds"], per_seed) + note]]
+
+
 def at_step(run_dir: Path, step: int) -> dict:
     """One run's evaluation return (mean, s.e., seeds) after the chunk ending at ``step`` and its
     training violations up to then (total and per seed); a ``ValueError`` if it never got there."""
@@ -657,6 +742,8 @@ KINDS: dict[str, Callable[[Path], str]] = {
     "profile": profile_kind,
     "peak": peak_kind,
     "tried": tried_kind,
+    "precision": precision_kind,
+    "precision-check": precision_check_kind,
     "mismatch": mismatch_kind,
     "safe-controller": safe_controller_kind,
 }

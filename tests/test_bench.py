@@ -206,3 +206,33 @@ def test_the_scaling_table_of_another_task_trains_that_task_at_its_paper_buffer(
     args = bench.build_parser().parse_args(["--only", "scaling", "--scale-task", "cartpol"])
     with pytest.raises(SystemExit, match="--scale-task 'cartpol' is not a task; valid: cartpole"):
         bench.run_sections(args)
+
+
+def test_the_precision_section_times_both_dtypes_of_one_program_side_by_side(monkeypatch):
+    """Each task's program is measured once per matmul dtype with everything else equal; the
+    ratio and the loop's GFLOP/s (seed-steps/s x the update's analytic FLOPs) follow."""
+    specs = []
+
+    def fake(spec, devices):
+        specs.append(spec)
+        if spec["kind"] == "chain":
+            return {"chain_gflops": {"float32": 150.0, "bfloat16": 240.0}}
+        return {
+            "seeds": spec["seeds"],
+            "seed_steps_per_s": 130.0 if "bf" in spec["matmul_dtype"] else 100.0,
+        }
+
+    monkeypatch.setattr(bench, "measure", fake)
+    args = bench.build_parser().parse_args(["--only", "precision", "--precision-tasks", "cartpole"])
+    section = bench.run_sections(args)["precision"]
+    programs = [s for s in specs if s["kind"] == "program"]
+    assert [s["matmul_dtype"] for s in programs] == ["float32", "bfloat16"]
+    assert [{**s, "matmul_dtype": None} for s in programs][0] == {
+        **programs[1],
+        "matmul_dtype": None,
+    }
+    numbers = section["tasks"]["cartpole"]
+    assert abs(numbers["speedup"] - 1.3) < 1e-12 and section["chain_gflops"]["bfloat16"] == 240.0
+    flops = numbers["update_matmul_flops"]
+    assert flops > 1e8 and abs(numbers["bfloat16"]["loop_gflops"] - 130.0 * flops / 1e9) < 1e-9
+    assert "bfloat16 / float32" in bench.precision_report(section)

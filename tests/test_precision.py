@@ -1,7 +1,12 @@
 """The networks' bfloat16 products (``matmul_dtype``): the product and its gradients against
-float32, the parameter layout both precisions share, the config's check, and a training run."""
+float32, the parameter layout both precisions share, the config's check, a training run, and
+the published tables of its speed and of its learning check."""
 
 from __future__ import annotations
+
+import json
+import shutil
+from pathlib import Path
 
 import jax
 import jax.numpy as jnp
@@ -97,3 +102,67 @@ def test_a_bfloat16_run_trains_finite_repeats_and_differs_from_float32(tmp_path)
     losses = [row["critic_loss"] for row in first]
     assert np.all(np.isfinite(losses))
     assert losses != [row["critic_loss"] for row in plain]
+
+
+RESULTS = Path(__file__).parent.parent / "docs" / "results"
+
+
+def bfloat16_twin(results: Path, returns_shift: float, **config: object) -> None:
+    """``results`` with the committed cart-pole AutoSafe run as float32 and a copy of it as its
+    bfloat16 twin, every evaluation return shifted by ``returns_shift``, ``config`` set."""
+    shutil.copytree(RESULTS / "cartpole" / "autosafe", results / "cartpole" / "autosafe")
+    twin = results / "precision" / "cartpole" / "autosafe@bfloat16"
+    shutil.copytree(RESULTS / "cartpole" / "autosafe", twin)
+    rows = [json.loads(line) for line in (twin / "metrics.jsonl").read_text().splitlines()]
+    for row in rows:
+        row["eval_return"] += returns_shift
+    (twin / "metrics.jsonl").write_text("".join(json.dumps(r) + "\n" for r in rows))
+    saved = json.loads((twin / "config.json").read_text())
+    (twin / "config.json").write_text(json.dumps({**saved, "matmul_dtype": "bfloat16", **config}))
+
+
+def test_the_learning_check_table_says_whether_bfloat16_lies_in_float32s_spread(tmp_path):
+    from experiments.publish import render
+
+    bfloat16_twin(tmp_path / "same", 1.0)
+    text = render(tmp_path / "same", "precision", "precision-check")
+    assert "| cartpole/AutoSafe | bfloat16 | 5 x 2e5 | 465 ± 2 | 458 – 472 | 0 |" in text
+    assert "| bfloat16 within float32's seeds |  | yes |  | yes |" in text
+    bfloat16_twin(tmp_path / "worse", -20.0, gamma=0.98)
+    text = render(tmp_path / "worse", "precision", "precision-check")
+    assert "| bfloat16 within float32's seeds |  | no |  | yes; the configurations also " in text
+    assert "differ in gamma |" in text
+
+
+def test_the_speed_table_shows_both_dtypes_and_their_ratios(tmp_path):
+    from experiments.publish import render
+
+    def point(rate: float) -> dict:
+        return {"seeds": 2, "seed_steps_per_s": rate, "loop_gflops": rate * 0.28}
+
+    numbers = {"float32": point(300.0), "bfloat16": point(390.0), "speedup": 1.3}
+    section = {"tasks": {"quadrotor": numbers}, "chain_gflops": {"float32": 150, "bfloat16": 240}}
+    (tmp_path / "precision.json").write_text(json.dumps({"precision": section}))
+    text = render(tmp_path.parent, tmp_path.name, "precision")
+    # 7 methods x 5 seeds x 10^6 steps at 390 seed-steps/s: 24.9 h.
+    assert "| quadrotor | bfloat16 | 2 | 390 | 109 | 240 | 24.9 |" in text
+    assert "| quadrotor | bfloat16 / float32 |  | 1.30x |  | 1.60x |  |" in text
+
+
+def test_the_exports_of_a_bfloat16_run_compute_in_float32():
+    """A bfloat16 run's parameters exported: the graph both exports reproduce is its float32
+    twin's, and the training-time policy differs from it only at bfloat16's precision."""
+    from autosafe_jax.deploy import deterministic_outputs
+    from autosafe_jax.inference import make_policy
+
+    bf16 = smoke_config("cartpole", "autosafe", hidden=(64, 64), matmul_dtype="bfloat16")
+    plain = smoke_config("cartpole", "autosafe", hidden=(64, 64))
+    params = Actor(hidden=(64, 64), action_size=1).init(jax.random.PRNGKey(4), jnp.zeros(4))
+    obs = jax.random.normal(jax.random.PRNGKey(5), (16, 4))
+    e = 0.1 * jax.random.normal(jax.random.PRNGKey(6), (16, 4))
+    exported = deterministic_outputs(bf16, params)(obs, e)
+    for a, b in zip(exported, deterministic_outputs(plain, params)(obs, e), strict=True):
+        np.testing.assert_array_equal(a, b)
+    trained, _ = make_policy(bf16)[0](params, obs, e, jax.random.PRNGKey(0), True)
+    np.testing.assert_allclose(trained, exported[0], rtol=0.02, atol=0.05)
+    assert not np.array_equal(trained, exported[0])
