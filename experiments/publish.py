@@ -201,7 +201,14 @@ def summarise(run_dir: Path) -> dict:
         "violations": int(vio[:, -1].sum()),
         "violations_per_seed": [int(x) for x in vio[:, -1]],
         "finished": (run_dir / "done.json").exists(),
+        "matmul_dtype": run_config(run_dir).get("matmul_dtype", "float32"),
     }
+
+
+def run_config(run_dir: Path) -> dict:
+    """The run's ``config.json`` as a dict ({} when it has none)."""
+    path = run_dir / "config.json"
+    return json.loads(path.read_text()) if path.exists() else {}
 
 
 # --- number formats -------------------------------------------------------------------------------
@@ -262,8 +269,10 @@ def method_dirs(root: Path) -> list[Path]:
 
 
 def label(run_dir: Path, n: dict) -> str:
-    """A row's method name, marked when its run has not finished."""
+    """A row's method name, marked when it trained with bfloat16 products and when its run
+    has not finished."""
     name = LABELS.get(run_dir.name, run_dir.name)
+    name = f"{name} (bfloat16)" if n.get("matmul_dtype") == "bfloat16" else name
     return name if n["finished"] else f"{name} (unfinished)"
 
 
@@ -568,15 +577,14 @@ def within(value: float, values: list[float]) -> str:
 
 
 def precision_check_kind(root: Path) -> str:
-    """The learning check of bfloat16 products: every ``<task>/<method>@bfloat16`` run under
-    ``root`` beside its float32 run in ``root.parent/<task>/<method>`` (the Figure 4 one):
-    ``precision_rows`` for each pair."""
+    """The learning check of bfloat16 products: every ``<task>/<method>`` run under ``root``
+    (trained with ``matmul_dtype`` bfloat16) beside its float32 run in
+    ``root.parent/<task>/<method>`` (the Figure 4 one): ``precision_rows`` for each pair."""
     rows = []
-    for run_dir in sorted(root.glob("*/*@bfloat16")):
-        plain = root.parent / run_dir.parent.name / run_dir.name.removesuffix("@bfloat16")
-        rows += precision_rows(plain, run_dir)
+    for run_dir in sorted(d for d in root.glob("*/*") if (d / "metrics.jsonl").exists()):
+        rows += precision_rows(root.parent / run_dir.parent.name / run_dir.name, run_dir)
     if not rows:
-        raise ValueError(f"no <task>/<method>@bfloat16 run under {root}")
+        raise ValueError(f"no <task>/<method> run under {root}")
     header = ["run", "products", "seeds x steps", "final eval return (mean ± s.e.)"]
     return table(header + ["per-seed range", "training violations"], rows)
 
@@ -589,6 +597,9 @@ def precision_rows(plain: Path, bf16: Path) -> list[list[str]]:
     from autosafe_jax.config import TrainConfig
 
     ref, new = summarise(plain), summarise(bf16)
+    dtypes = (ref["matmul_dtype"], new["matmul_dtype"])
+    if dtypes != PRODUCTS:
+        raise ValueError(f"{plain} and {bf16} trained with {dtypes}, expected {PRODUCTS}")
     configs = [
         TrainConfig.from_dict(json.loads((d / "config.json").read_text())) for d in (plain, bf16)
     ]

@@ -353,14 +353,10 @@ def parse_env_value(name: str, raw: str, default: object) -> object:
 
 def run_name(config: TrainConfig) -> str:
     """The run directory's name: the method, ``@robust`` for the robust envelope,
-    ``@randomised`` for plants drawn per episode, ``@bfloat16`` for bfloat16 products, then
-    ``@key=value`` per environment override (so a variant never shares a directory with
-    another)."""
-    flags = (
-        ("robust", config.robust_envelope),
-        ("randomised", config.randomise_plant),
-        ("bfloat16", config.matmul_dtype == "bfloat16"),
-    )
+    ``@randomised`` for plants drawn per episode, then ``@key=value`` per environment override
+    (so a variant never shares a directory with another). How it is computed
+    (``matmul_dtype``) is not a variant: the same experiment, recorded in ``config.json``."""
+    flags = (("robust", config.robust_envelope), ("randomised", config.randomise_plant))
     parts = [config.method, *(name for name, on in flags if on)]
     for name, value in config.env_overrides:
         text = "_".join(map(str, value)) if isinstance(value, tuple) else str(value)

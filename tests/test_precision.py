@@ -83,13 +83,13 @@ def test_an_unknown_matmul_dtype_is_named():
         )
 
 
-def test_the_sweep_option_names_the_run():
+def test_the_sweep_option_is_recorded_and_the_run_keeps_its_name():
     from experiments.sweep import build_parser, run_name, sweep_config
 
     args = build_parser().parse_args(["--task", "cartpole", "--set", "matmul_dtype=bfloat16"])
     config = sweep_config(args, "autosafe")
     assert config.matmul_dtype == "bfloat16" and config.to_dict()["matmul_dtype"] == "bfloat16"
-    assert run_name(config) == "autosafe@bfloat16"
+    assert run_name(config) == "autosafe"  # the same experiment, not a variant
 
 
 def test_a_bfloat16_run_trains_finite_repeats_and_differs_from_float32(tmp_path):
@@ -111,7 +111,7 @@ def bfloat16_twin(results: Path, returns_shift: float, **config: object) -> None
     """``results`` with the committed cart-pole AutoSafe run as float32 and a copy of it as its
     bfloat16 twin, every evaluation return shifted by ``returns_shift``, ``config`` set."""
     shutil.copytree(RESULTS / "cartpole" / "autosafe", results / "cartpole" / "autosafe")
-    twin = results / "precision" / "cartpole" / "autosafe@bfloat16"
+    twin = results / "precision" / "cartpole" / "autosafe"
     shutil.copytree(RESULTS / "cartpole" / "autosafe", twin)
     rows = [json.loads(line) for line in (twin / "metrics.jsonl").read_text().splitlines()]
     for row in rows:
@@ -127,11 +127,16 @@ def test_the_learning_check_table_says_whether_bfloat16_lies_in_float32s_spread(
     bfloat16_twin(tmp_path / "same", 1.0)
     text = render(tmp_path / "same", "precision", "precision-check")
     assert "| cartpole/AutoSafe | bfloat16 | 5 x 2e5 | 465 ± 2 | 458 – 472 | 0 |" in text
+    assert "| cartpole/AutoSafe | float32 | 5 x 2e5 | 464 ± 2 | 457 – 471 | 0 |" in text
     assert "| bfloat16 within float32's seeds |  | yes |  | yes |" in text
     bfloat16_twin(tmp_path / "worse", -20.0, gamma=0.98)
     text = render(tmp_path / "worse", "precision", "precision-check")
     assert "| bfloat16 within float32's seeds |  | no |  | yes; the configurations also " in text
     assert "differ in gamma |" in text
+    # The Figure 4 tables mark a run trained with bfloat16 products.
+    assert "| AutoSafe (bfloat16) | 444 ± 2 | 0 |" in render(
+        tmp_path / "worse", "precision/cartpole", "summary"
+    )
 
 
 def test_the_speed_table_shows_both_dtypes_and_their_ratios(tmp_path):
