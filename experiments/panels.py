@@ -21,11 +21,19 @@ groups of at most two runs, one per core, each followed by one of issue 18's sho
 (E.6's goals, E.2's and E.3's variants, CBF; 5 seeds each) while those last, so that the two
 fill a sitting; the last short group is the quadruped's AutoSafe without the warm-up (issue 14),
 a variant kept in a root of its own (``seed0-no-warmup``) and not merged into ``docs/results``.
+
+The quadrotor's and the quadruped's Figure 4 methods that had not started when the learning
+check of bfloat16 products passed (docs/performance.md, "bfloat16 products") train with them
+(``BFLOAT16``), so do the quadrotor's CBF runs and the quadruped's no-warm-up runs; the
+quadrotor's AutoSafe and SAC had started and keep float32 for all five seeds
+(``FLOAT32_STARTED``), and the cart-pole and glucose ablations keep float32, the precision of the
+Figure 4 runs they are compared with.
 """
 
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import sys
 import time
 from collections.abc import Callable
@@ -33,6 +41,8 @@ from dataclasses import dataclass
 from pathlib import Path
 
 DEFAULT_KEPT = Path("docs/results/units")
+BFLOAT16 = ("--set", "matmul_dtype=bfloat16")
+FLOAT32_STARTED = {("quadrotor", "autosafe"), ("quadrotor", "sac")}
 
 
 @dataclass(frozen=True)
@@ -51,11 +61,12 @@ class Group:
     options: tuple[str, ...] = ()
 
     def label(self) -> str:
-        """``task methods seeds first-last env [variant]``, e.g. ``cartpole simplex seeds 0-4
-        x_goal=0.0``."""
+        """``task methods seeds first-last env [variant] bfloat16``, e.g. ``cartpole simplex
+        seeds 0-4 x_goal=0.0``; ``bfloat16`` when the group trains with bfloat16 products."""
         seeds = f"seeds {self.first}-{self.first + self.seeds - 1}"
         variant = [f"[{self.variant}]"] if self.variant else []
-        return " ".join([self.task, ",".join(self.methods), seeds, *self.env, *variant])
+        products = ["bfloat16"] if BFLOAT16[1] in self.options else []
+        return " ".join([self.task, ",".join(self.methods), seeds, *self.env, *variant, *products])
 
     def argv(self, out: Path) -> list[str]:
         """The ``experiments.sweep`` arguments of this group, writing under ``out``."""
@@ -98,7 +109,15 @@ def figure4_groups() -> list[Group]:
 
     tasks = ("quadrotor", "quadruped")
     groups = [g for t in tasks for g in first_three(t)] + [g for t in tasks for g in the_rest(t)]
-    return groups + method_groups("quadrotor", "cbf")
+    return [with_products(g) for g in groups + method_groups("quadrotor", "cbf")]
+
+
+def with_products(group: Group) -> Group:
+    """``group`` with ``BFLOAT16`` among its options unless one of its methods began in float32
+    (``FLOAT32_STARTED``): a method's seed groups all share one precision."""
+    if any((group.task, m) in FLOAT32_STARTED for m in group.methods):
+        return group
+    return dataclasses.replace(group, options=(*group.options, *BFLOAT16))
 
 
 def ablation_groups() -> list[Group]:
@@ -128,7 +147,7 @@ NO_WARMUP = Group(
     5,
     0,
     variant="no-warmup",
-    options=("--warmup-steps", "0", "--steps", "100000"),
+    options=("--warmup-steps", "0", "--steps", "100000", *BFLOAT16),
 )
 
 

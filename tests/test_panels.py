@@ -56,7 +56,7 @@ def test_the_no_warmup_variant_trains_apart_and_is_not_merged(tmp_path):
     its own, so its ``autosafe`` runs never meet the Figure 4 ones, and no merge command."""
     variant = panels.NO_WARMUP
     assert variant in PLAN and PLAN.index(variant) > PLAN.index(
-        Group("quadruped", ("autosafe",), 2, 2)
+        panels.with_products(Group("quadruped", ("autosafe",), 2, 2))
     )
     (config,) = panels.group_configs(variant)
     assert (config.task, config.method, config.seeds, config.seed) == (
@@ -221,3 +221,24 @@ def test_within_trains_only_the_groups_that_finish_in_time_and_says_why_not(
     with pytest.raises(SystemExit):
         panels.main(["--out", str(out), "--within", "0"])
     assert "--within 0.0: expected a positive number of hours" in capsys.readouterr().err
+
+
+def test_each_run_keeps_one_precision_and_the_started_float32_runs_stay_float32():
+    """Every group of a (task, run) trains with the same products; the quadrotor's AutoSafe
+    and SAC (begun in float32), the cart-pole and glucose ablations stay float32; the other
+    quadrotor and quadruped runs, the no-warm-up variant included, train in bfloat16."""
+    dtypes: dict[tuple[str, str, str], set[str]] = {}
+    for group in PLAN:
+        for config in panels.group_configs(group):
+            key = (group.variant, group.task, config.method)
+            dtypes.setdefault(key, set()).add(config.matmul_dtype)
+    assert all(len(found) == 1 for found in dtypes.values()), dtypes
+    for (variant, task, method), (dtype,) in dtypes.items():
+        float32 = task in ("cartpole", "glucose") or (task, method) in panels.FLOAT32_STARTED
+        assert dtype == ("float32" if float32 else "bfloat16"), (variant, task, method)
+    assert ("", "quadrotor", "simplex") in dtypes and (
+        "no-warmup",
+        "quadruped",
+        "autosafe",
+    ) in dtypes
+    assert "bfloat16" in panels.NO_WARMUP.label()
