@@ -108,6 +108,18 @@ def newest_verified_step(manager: ocp.CheckpointManager) -> int:
     raise ValueError(f"no checkpoint in {directory} verifies ({reasons})")
 
 
+def run_config(run_dir: Path) -> TrainConfig:
+    """The ``TrainConfig`` of the run in ``run_dir``; a one-line error when there is no run
+    there or its ``config.json`` is damaged."""
+    config_path = run_dir / "config.json"
+    if not config_path.exists():
+        raise FileNotFoundError(f"{run_dir} is not a run directory (no config.json)")
+    try:
+        return TrainConfig.from_dict(json.loads(config_path.read_text()))
+    except (ValueError, TypeError, KeyError) as error:
+        raise ValueError(f"{config_path} is damaged ({error}); cannot tell what ran") from None
+
+
 def load_policy(run_dir: str | Path, seed_index: int = 0) -> LoadedPolicy:
     """Load the latest checkpointed policy of ``run_dir`` for seed ``seed_index``.
 
@@ -115,13 +127,7 @@ def load_policy(run_dir: str | Path, seed_index: int = 0) -> LoadedPolicy:
     of range, a checkpoint of another task or method, or one whose shapes do not match.
     """
     run_dir = Path(run_dir)
-    config_path = run_dir / "config.json"
-    if not config_path.exists():
-        raise FileNotFoundError(f"{run_dir} is not a run directory (no config.json)")
-    try:
-        config = TrainConfig.from_dict(json.loads(config_path.read_text()))
-    except (ValueError, TypeError, KeyError) as error:
-        raise ValueError(f"{config_path} is damaged ({error}); cannot tell what ran") from None
+    config = run_config(run_dir)
     if not 0 <= seed_index < config.seeds:
         raise ValueError(f"seed_index {seed_index} out of range: the run has {config.seeds} seeds")
     method = method_of(config)

@@ -42,6 +42,7 @@ from typing import Any
 
 import numpy as np
 
+from autosafe_jax.config import MATMUL_DTYPES
 from experiments.profile_update import alternatives_point, format_profile, profile_point
 
 SECTIONS = (
@@ -1059,6 +1060,18 @@ def apply_quick(args: argparse.Namespace) -> None:
     args.latency_calls = 200
 
 
+def scaling_setup(args: argparse.Namespace, tasks: list[str]) -> tuple[str, list[int]]:
+    """The scaling table's task (``--scale-task``, checked; default cartpole) and buffer sizes
+    (``--scale-buffers``, else the paper sizes of that task or of ``tasks``)."""
+    scale_task = args.scale_task or "cartpole"
+    if scale_task not in (known := registered_tasks()):
+        valid = ", ".join(known)
+        raise SystemExit(f"error: --scale-task {scale_task!r} is not a task; valid: {valid}")
+    if args.scale_buffers:
+        return scale_task, parse_ints(args.scale_buffers)
+    return scale_task, default_buffers([scale_task] if args.scale_task else tasks)
+
+
 def run_sections(args: argparse.Namespace) -> dict[str, Any]:
     """Measure every requested section; returns the JSON-able result."""
     sections = [s for s in args.only.split(",") if s]
@@ -1066,14 +1079,7 @@ def run_sections(args: argparse.Namespace) -> dict[str, Any]:
     if unknown:
         raise SystemExit(f"error: unknown section(s) {unknown}; valid: {', '.join(SECTIONS)}")
     tasks = args.tasks.split(",") if args.tasks else registered_tasks()
-    scale_task = args.scale_task or "cartpole"
-    if scale_task not in (known := registered_tasks()):
-        valid = ", ".join(known)
-        raise SystemExit(f"error: --scale-task {scale_task!r} is not a task; valid: {valid}")
-    if args.scale_buffers:
-        buffers = parse_ints(args.scale_buffers)
-    else:
-        buffers = default_buffers([scale_task] if args.scale_task else tasks)
+    scale_task, buffers = scaling_setup(args, tasks)
     base = dict(
         kind="train",
         task="cartpole",
@@ -1199,9 +1205,6 @@ def grid_section(args: argparse.Namespace) -> dict[str, Any]:
             rate = out[task]["grid_seed_steps_per_s"]
             out[task]["panel_hours"] = QUADROTOR_PANEL_SEED_STEPS / rate / 3600
     return out
-
-
-MATMUL_DTYPES = ("float32", "bfloat16")  # the precision section's, in TrainConfig's names
 
 
 def update_matmul_flops(task: str, method: str) -> float:

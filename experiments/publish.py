@@ -35,6 +35,7 @@ from pathlib import Path
 
 import numpy as np
 
+from autosafe_jax.config import MATMUL_DTYPES
 from autosafe_jax.storage import atomic_write
 
 RESULT_FILES = ("config.json", "metrics.jsonl", "done.json")
@@ -540,7 +541,7 @@ def peak_kind(root: Path) -> str:
     return table(header + [f"layer chain, {r} run(s)/device" for r in runs], rows)
 
 
-PRODUCTS = ("float32", "bfloat16")  # TrainConfig.matmul_dtype's values, as the tables name them
+PRODUCTS = MATMUL_DTYPES  # float32, then bfloat16: the tables' order
 
 
 def precision_kind(root: Path) -> str:
