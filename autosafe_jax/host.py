@@ -30,3 +30,34 @@ def host_fingerprint() -> str:
         keep = [ln for ln in lines if ln.startswith(("model name", "flags"))][:2]
         text += " ".join(keep)
     return hashlib.sha256(text.encode()).hexdigest()[:12]
+
+
+# The instruction-set extensions that decide how fast XLA's CPU matmuls can be (FMA width,
+# AVX-512, bfloat16 dot products, AMX tiles): what a benchmark's figures depend on.
+MATRIX_FLAGS = (
+    "avx2",
+    "fma",
+    "avx512f",
+    "avx512_bf16",
+    "avx512_vnni",
+    "avx_vnni",
+    "amx_tile",
+    "amx_bf16",
+    "amx_int8",
+)
+
+
+def matrix_flags(cpuinfo: str) -> list[str]:
+    """The ``MATRIX_FLAGS`` that ``cpuinfo`` (the text of ``/proc/cpuinfo``) lists on its first
+    ``flags`` line, in ``MATRIX_FLAGS``' order; empty without such a line."""
+    for line in cpuinfo.splitlines():
+        if line.startswith("flags"):
+            present = set(line.split(":", 1)[1].split())
+            return [flag for flag in MATRIX_FLAGS if flag in present]
+    return []
+
+
+def cpu_matrix_flags() -> list[str]:
+    """This CPU's ``matrix_flags`` (empty where ``/proc/cpuinfo`` does not exist)."""
+    cpuinfo = Path("/proc/cpuinfo")
+    return matrix_flags(cpuinfo.read_text()) if cpuinfo.exists() else []

@@ -1271,12 +1271,15 @@ def precision_report(section: dict[str, Any]) -> str:
 
 
 def machine_meta(args: argparse.Namespace) -> dict[str, Any]:
-    """Where and how the numbers were taken."""
-    from autosafe_jax.host import cpu_model
+    """Where and how the numbers were taken: the CPU's model, its matrix instruction sets
+    (``host.matrix_flags``: the same model name has come with and without AMX) and kind."""
+    from autosafe_jax.host import cpu_matrix_flags, cpu_model, host_fingerprint
 
     return {
         "when": datetime.now(timezone.utc).isoformat(timespec="seconds"),
         "cpu": cpu_model(),
+        "cpu_flags": cpu_matrix_flags(),
+        "host_fingerprint": host_fingerprint(),
         "cores": os.cpu_count(),
         "load_avg_at_start": os.getloadavg(),
         "python": platform.python_version(),

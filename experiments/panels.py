@@ -22,6 +22,12 @@ groups of at most two runs, one per core, each followed by one of issue 18's sho
 fill a sitting; the last short group is the quadruped's AutoSafe without the warm-up (issue 14),
 a variant kept in a root of its own (``seed0-no-warmup``) and not merged into ``docs/results``.
 
+A method without a partner leaves its seed 4 as a group of one run. Such a group trains on one
+device (``--devices 1``), and ``train`` runs it beside the plan's next one-device group, each
+sweep in its own process, the two sharing the two cores: one run alone in a two-device program
+would leave a core computing a padding copy. The pair's numbers are each run's own; its command
+run alone repeats them.
+
 The quadrotor's and the quadruped's Figure 4 methods that had not started when the learning
 check of bfloat16 products passed (docs/performance.md, "bfloat16 products") train with them
 (``BFLOAT16``), so do the quadrotor's CBF runs and the quadruped's no-warm-up runs; the
@@ -59,21 +65,31 @@ class Group:
     env: tuple[str, ...] = ()
     variant: str = ""
     options: tuple[str, ...] = ()
+    devices: int | None = None  # the sweep's --devices; None: the sweep's default
 
     def label(self) -> str:
-        """``task methods seeds first-last env [variant] bfloat16``, e.g. ``cartpole simplex
-        seeds 0-4 x_goal=0.0``; ``bfloat16`` when the group trains with bfloat16 products."""
+        """``task methods seeds first-last env [variant] bfloat16 1-device``, e.g. ``cartpole
+        simplex seeds 0-4 x_goal=0.0``; ``bfloat16`` when the group trains with bfloat16
+        products, ``1-device`` when it trains on one device (beside another such group)."""
         seeds = f"seeds {self.first}-{self.first + self.seeds - 1}"
         variant = [f"[{self.variant}]"] if self.variant else []
         products = ["bfloat16"] if BFLOAT16[1] in self.options else []
-        return " ".join([self.task, ",".join(self.methods), seeds, *self.env, *variant, *products])
+        devices = [f"{self.devices}-device"] if self.devices else []
+        words = [self.task, ",".join(self.methods), seeds, *self.env, *variant, *products]
+        return " ".join([*words, *devices])
 
     def argv(self, out: Path) -> list[str]:
         """The ``experiments.sweep`` arguments of this group, writing under ``out``."""
         argv = ["--task", self.task, "--methods", ",".join(self.methods)]
         argv += ["--seeds", str(self.seeds), "--seed", str(self.first)]
         argv += [arg for pair in self.env for arg in ("--env", pair)]
+        argv += ["--devices", str(self.devices)] if self.devices else []
         return [*argv, *self.options, "--out", str(group_root(out, self)), "--no-plot"]
+
+    @property
+    def runs(self) -> int:
+        """How many runs (method x seed) the group's sweep trains."""
+        return len(self.methods) * self.seeds
 
 
 def group_root(root: Path, group: Group) -> Path:
@@ -84,9 +100,13 @@ def group_root(root: Path, group: Group) -> Path:
 
 def method_groups(task: str, method: str, partner: str | None = None) -> list[Group]:
     """``method``'s five seeds on ``task``: two groups of two, then seed 4, beside
-    ``partner``'s seed 4 in one program where given (a pair the grid trains together)."""
-    last = (method,) if partner is None else (method, partner)
-    return [Group(task, (method,), 2, 0), Group(task, (method,), 2, 2), Group(task, last, 1, 4)]
+    ``partner``'s seed 4 in one program where given (a pair the grid trains together), else
+    alone on one device (``train`` runs it beside the next such group)."""
+    if partner is None:
+        last = Group(task, (method,), 1, 4, devices=1)
+    else:
+        last = Group(task, (method, partner), 1, 4)
+    return [Group(task, (method,), 2, 0), Group(task, (method,), 2, 2), last]
 
 
 def figure4_groups() -> list[Group]:
@@ -190,13 +210,15 @@ def group_left(group: Group, out: Path, kept: Path) -> int:
 
 
 def kept_rates(plan: list[Group], kept: Path) -> dict[str, float]:
-    """Per task, the mean seed-steps/s of the programs of its kept groups (their
-    ``done.json``: the rate at the median chunk where it has one, else at the mean chunk);
-    tasks without one are absent."""
+    """Per task, the mean seed-steps/s of the programs of its kept groups of more than one run
+    (their ``done.json``: the rate at the median chunk where it has one, else at the mean
+    chunk); tasks without one are absent."""
     import json
 
     rates: dict[str, list[float]] = {}
     for group in plan:
+        if group.runs == 1:  # one core's rate, beside another group: not the machine's
+            continue
         for name in run_names(group):
             done = group_root(kept, group) / group.task / name / "done.json"
             if not done.exists():
@@ -261,25 +283,48 @@ def keep(group: Group, out: Path, kept: Path) -> None:
 MARGIN = 1.1  # a group fits the time left if its chunks at the kept rate, plus 10 %, do
 
 
-def fits(
-    group: Group, plan: list[Group], out: Path, kept: Path, seconds_left: float
-) -> tuple[bool, str]:
-    """Whether ``group``'s seed-steps left train within ``seconds_left`` at its task's rate
-    over ``plan``'s kept groups (``kept_rates``, times ``MARGIN`` for compile, evaluation and
-    the machine's swings), and a line saying why not. A task that no kept group gives a rate
-    never fits."""
-    left = group_left(group, out, kept)
-    what = group.label()
+def group_rate(group: Group, plan: list[Group], kept: Path) -> float | None:
+    """The seed-steps/s ``group`` is expected to train at: its task's rate over ``plan``'s
+    kept groups (``kept_rates``), half that for a group of one run (one of the two cores);
+    None without a rate for its task."""
     rate = kept_rates(plan, kept).get(group.task)
     if rate is None:
-        return False, f"left for later: {what} (no kept {group.task} group gives a rate yet)"
-    need = MARGIN * left / rate
+        return None
+    return rate / 2 if group.runs == 1 else rate
+
+
+def fits(
+    groups: list[Group], plan: list[Group], out: Path, kept: Path, seconds_left: float
+) -> tuple[bool, str]:
+    """Whether ``groups`` (one, or a pair side by side) finish within ``seconds_left``: each
+    group's seed-steps left at its ``group_rate`` times ``MARGIN`` (compile, evaluation and the
+    machine's swings), the longest of them; and a line saying why not. A task that no kept
+    group gives a rate never fits."""
+    what = " beside ".join(g.label() for g in groups)
+    rates = [group_rate(g, plan, kept) for g in groups]
+    if None in rates:
+        task = groups[rates.index(None)].task
+        return False, f"left for later: {what} (no kept {task} group gives a rate yet)"
+    need = max(MARGIN * group_left(g, out, kept) / r for g, r in zip(groups, rates, strict=True))
     if need > seconds_left:
+        shown = " and ".join(f"{r:.0f}" for r in rates)
         return False, (
-            f"left for later: {what} needs about {need / 3600:.1f} h at {rate:.0f} "
+            f"left for later: {what} needs about {need / 3600:.1f} h at {shown} "
             f"seed-steps/s, {max(seconds_left, 0) / 3600:.1f} h are left"
         )
     return True, ""
+
+
+def partner(plan: list[Group], group: Group, out: Path, kept: Path) -> Group | None:
+    """The group that trains beside the one-device ``group``: the plan's next one-device
+    group after it that is neither kept nor finished (None for other groups, or none left)."""
+    if group.devices != 1:
+        return None
+    later = plan[plan.index(group) + 1 :]
+    for other in later:
+        if other.devices == 1 and group_state(other, out, kept) in ("new", "started"):
+            return other
+    return None
 
 
 def train(
@@ -290,26 +335,60 @@ def train(
     clock: Callable[[], float] = time.monotonic,
 ) -> int:
     """Train every group of ``plan`` not yet finished, in order, each sweep in its own process
-    (it sets the device count before jax starts), keeping each as soon as it finishes. With
-    ``within_s``, a group that would not finish within that many seconds of the start (``fits``)
-    is left for a later sitting and the next one that would is trained. Returns the first
-    failing sweep's exit code (0 when all finished or left)."""
-    from experiments.sweep import run_in_process
-
+    (it sets the device count before jax starts), keeping each as soon as it finishes; a
+    one-device group trains beside its ``partner``. With ``within_s``, a group (or pair) that
+    would not finish within that many seconds of the start (``fits``) is left for a later
+    sitting (a pair that does not fit is tried as its first group alone) and the next one
+    that would is trained. Returns the first failing sweep's exit code (0 when all finished
+    or left)."""
     deadline = None if within_s is None else clock() + within_s
     for group in plan:
         state = group_state(group, out, kept)
         if state == "kept":
             continue
-        if state != "finished" and deadline is not None:
-            ok, why = fits(group, plan, out, kept, deadline - clock())
+        if state == "finished":
+            keep(group, out, kept)
+            continue
+        batch = [group, *filter(None, [partner(plan, group, out, kept)])]
+        if deadline is not None:
+            ok, why = fits(batch, plan, out, kept, deadline - clock())
+            if not ok and len(batch) == 2:
+                batch = [group]
+                ok, why = fits(batch, plan, out, kept, deadline - clock())
             if not ok:
                 print(why, flush=True)
                 continue
-        if state != "finished" and (code := run_in_process(group.argv(out))):
+        if code := train_side_by_side(batch, out, kept):
             return code
-        keep(group, out, kept)
     return 0
+
+
+def train_side_by_side(groups: list[Group], out: Path, kept: Path) -> int:
+    """Train ``groups`` at once, each sweep in its own process, keeping each as soon as its
+    sweep ends well; the first failing sweep's exit code once all have ended, else 0."""
+    from experiments.sweep import run_in_process, start_in_process, wait_in_process
+
+    if len(groups) == 1:
+        code = run_in_process(groups[0].argv(out))
+        if not code:
+            keep(groups[0], out, kept)
+        return code
+    running = {start_in_process(g.argv(out)): g for g in groups}
+    first_failure = 0
+    while running:
+        ended = [proc for proc in running if proc.poll() is not None]
+        for proc in ended:
+            group = running.pop(proc)
+            if code := wait_in_process(proc):
+                first_failure = first_failure or code
+            else:
+                keep(group, out, kept)
+        if running and not ended:
+            time.sleep(POLL_S)
+    return first_failure
+
+
+POLL_S = 5.0  # how often train_side_by_side looks for an ended sweep
 
 
 def keep_started(plan: list[Group], out: Path, kept: Path) -> list[Group]:

@@ -507,6 +507,23 @@ def run_in_process(argv: list[str]) -> int:
     return code
 
 
+def start_in_process(argv: list[str]) -> subprocess.Popen:
+    """Start the sweep of ``argv`` in a fresh Python process without waiting for it (to train
+    beside another); its command is printed first. ``wait_in_process`` ends it."""
+    print("python -m experiments.sweep " + shlex.join(argv), flush=True)
+    return subprocess.Popen([sys.executable, "-m", "experiments.sweep", *argv])
+
+
+def wait_in_process(proc: subprocess.Popen) -> int:
+    """The exit code of a sweep from ``start_in_process`` once it has ended, with a one-line
+    error naming its command if it failed."""
+    code = proc.wait()
+    if code:
+        command = shlex.join(["python", *proc.args[1:]])
+        print(f"error: {command} exited with {code}; run again to resume", file=sys.stderr)
+    return code
+
+
 def main(argv: list[str] | None = None) -> int:
     """Entry point: run (or resume, or skip) each method, then draw the task's figure."""
     args = build_parser().parse_args(argv)

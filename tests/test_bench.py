@@ -236,3 +236,14 @@ def test_the_precision_section_times_both_dtypes_of_one_program_side_by_side(mon
     flops = numbers["update_matmul_flops"]
     assert flops > 1e8 and abs(numbers["bfloat16"]["loop_gflops"] - 130.0 * flops / 1e9) < 1e-9
     assert "bfloat16 / float32" in bench.precision_report(section)
+
+
+def test_the_meta_names_the_cpus_matrix_instruction_sets():
+    """The same model name has come with AMX and without it: the meta records the flags."""
+    from autosafe_jax.host import matrix_flags
+
+    cpuinfo = "model name\t: AMD EPYC\nflags\t\t: fpu sse avx2 fma avx512f avx512_bf16 amx_tile\n"
+    assert matrix_flags(cpuinfo) == ["avx2", "fma", "avx512f", "avx512_bf16", "amx_tile"]
+    assert matrix_flags("model name\t: x\nflags : fpu sse\n") == [] == matrix_flags("")
+    meta = bench.machine_meta(bench.build_parser().parse_args(["--only", "grid"]))
+    assert isinstance(meta["cpu_flags"], list) and len(meta["host_fingerprint"]) == 12

@@ -3,6 +3,7 @@ seeds 0-4 exactly once, and training skips, resumes and keeps groups by what is 
 
 import json
 import subprocess
+import sys
 from pathlib import Path
 
 import pytest
@@ -242,3 +243,137 @@ def test_each_run_keeps_one_precision_and_the_started_float32_runs_stay_float32(
         "autosafe",
     ) in dtypes
     assert "bfloat16" in panels.NO_WARMUP.label()
+
+
+def test_every_one_run_group_trains_on_one_device_and_all_but_the_last_have_a_partner():
+    """A method without a partner leaves seed 4 as a group of one run: it trains on one device
+    (``--devices 1``), and the plan pairs each such group with the next one."""
+    single = [g for g in PLAN if g.runs == 1]
+    assert single and all(g.devices == 1 for g in single)
+    assert all(g.devices is None for g in PLAN if g.runs > 1)
+    argv = single[0].argv(Path("out"))
+    assert argv[argv.index("--devices") + 1] == "1" and "1-device" in single[0].label()
+    assert "--devices" not in GROUPS[0].argv(Path("out"))
+    out, kept = Path("out-that-does-not-exist"), Path("kept-that-does-not-exist")
+    partners = [panels.partner(PLAN, g, out, kept) for g in single]
+    assert partners[:-1] == single[1:] and partners[-1] is None
+    assert panels.partner(PLAN, GROUPS[0], out, kept) is None
+
+
+ALONE = [
+    Group("quadrotor", ("adalam",), 1, 4, devices=1),
+    Group("quadrotor", ("autosafe",), 2, 0),
+    Group("quadruped", ("lyapunov",), 1, 4, devices=1),
+]
+
+
+class FakeSweeps:
+    """``start_in_process``/``run_in_process`` stand-ins: a sweep ends (faking its runs' files
+    under ``out``) only once every sweep started before the first wait has been started."""
+
+    def __init__(self, out: Path, plan: list[Group], codes: dict[str, int] | None = None):
+        self.out, self.plan, self.codes = out, plan, codes or {}
+        self.events: list[str] = []
+
+    def name(self, argv: list[str]) -> str:
+        return f"{argv[argv.index('--task') + 1]}/{argv[argv.index('--methods') + 1]}"
+
+    def finish(self, argv: list[str]) -> int:
+        name = self.name(argv)
+        code = self.codes.get(name, 0)
+        if not code:
+            finish(self.out, next(g for g in self.plan if g.argv(self.out) == argv))
+        return code
+
+    def start(self, argv: list[str]):
+        self.events.append(f"start {self.name(argv)}")
+        fake = self
+
+        class Proc:
+            args = [sys.executable, "-m", "experiments.sweep", *argv]
+
+            def poll(self):
+                return fake.finish(argv)
+
+        return Proc()
+
+    def wait(self, proc) -> int:
+        argv = proc.args[3:]
+        self.events.append(f"end {self.name(argv)}")
+        return self.codes.get(self.name(argv), 0)
+
+    def run(self, argv: list[str]) -> int:
+        self.events.append(f"alone {self.name(argv)}")
+        return self.finish(argv)
+
+
+def test_one_device_groups_train_side_by_side_and_each_is_kept_when_it_ends(tmp_path, monkeypatch):
+    out, kept = tmp_path / "out", tmp_path / "kept"
+    fake = FakeSweeps(out, ALONE)
+    for name in ("start_in_process", "wait_in_process", "run_in_process"):
+        monkeypatch.setattr(sweep_module, name, getattr(fake, name.split("_")[0]))
+    assert panels.train(ALONE, out, kept) == 0
+    # the quadruped's seed 4 is pulled forward beside the quadrotor's; the 2-run group after
+    assert fake.events == [
+        "start quadrotor/adalam",
+        "start quadruped/lyapunov",
+        "end quadrotor/adalam",
+        "end quadruped/lyapunov",
+        "alone quadrotor/autosafe",
+    ]
+    assert [group_state(g, out, kept) for g in ALONE] == ["kept"] * 3
+
+
+def test_a_failing_sweep_beside_another_ends_the_plan_after_the_other_is_kept(
+    tmp_path, monkeypatch
+):
+    out, kept = tmp_path / "out", tmp_path / "kept"
+    fake = FakeSweeps(out, ALONE, codes={"quadrotor/adalam": 5})
+    for name in ("start_in_process", "wait_in_process", "run_in_process"):
+        monkeypatch.setattr(sweep_module, name, getattr(fake, name.split("_")[0]))
+    assert panels.train(ALONE, out, kept) == 5
+    assert [group_state(g, out, kept) for g in ALONE] == ["new", "new", "kept"]
+    assert "alone quadrotor/autosafe" not in fake.events
+
+
+def test_a_sweep_started_beside_another_names_its_command_when_it_fails(capsys):
+    class Ended:
+        """What ``wait_in_process`` reads of a process: its command and its exit code."""
+
+        args = [sys.executable, "-m", "experiments.sweep", *ALONE[0].argv(Path("out"))]
+
+        def wait(self) -> int:
+            return 5
+
+    assert sweep_module.wait_in_process(Ended()) == 5
+    line = capsys.readouterr().err.strip()
+    assert line.startswith("error: python -m experiments.sweep --task quadrotor --methods adalam")
+    assert line.endswith("exited with 5; run again to resume")
+
+
+def test_a_one_run_group_needs_half_the_rate_and_a_pair_that_does_not_fit_goes_alone(
+    tmp_path, monkeypatch, capsys
+):
+    """At the quadrotor's kept rate of 100 seed-steps/s, a one-run group of 10^6 steps trains
+    at 50: 6.1 h with the margin. The quadruped has no rate, so the pair does not fit and the
+    quadrotor's group is tried alone; one-run groups do not enter the kept rate."""
+    out, kept = tmp_path / "out", tmp_path / "kept"
+    finish(out, GROUPS[0])
+    panels.keep(GROUPS[0], out, kept)  # 100 seed-steps/s
+    solo = Group("quadrotor", ("adalam",), 1, 0, devices=1)
+    finish(out, solo)
+    panels.keep(solo, out, kept)
+    done = group_root(kept, solo) / "quadrotor" / "adalam" / "done.json"
+    done.write_text(json.dumps({"seed_steps_per_s": 10.0}))
+    plan = [GROUPS[0], solo, *ALONE]
+    assert panels.kept_rates(plan, kept) == {"quadrotor": pytest.approx(100.0)}
+    assert panels.group_rate(ALONE[0], plan, kept) == pytest.approx(50.0)
+    fake = FakeSweeps(out, plan)
+    for name in ("start_in_process", "wait_in_process", "run_in_process"):
+        monkeypatch.setattr(sweep_module, name, getattr(fake, name.split("_")[0]))
+    assert panels.train(plan, out, kept, within_s=6 * 3600.0, clock=lambda: 0.0) == 0
+    said = capsys.readouterr().out
+    assert "left for later: quadrotor adalam seeds 4-4 1-device beside quadruped" not in said
+    assert "quadrotor adalam seeds 4-4 1-device needs about 6.1 h at 50 seed-steps/s" in said
+    assert panels.train(plan, out, kept, within_s=6.2 * 3600.0, clock=lambda: 0.0) == 0
+    assert fake.events[0] == "alone quadrotor/adalam"
