@@ -412,7 +412,8 @@ def last_step(group: Group, root: Path) -> int:
 
 def publish_commands(plan: list[Group], out: Path, kept: Path) -> list[str]:
     """For each run of the plan whose groups are all kept, the command that merges them into
-    ``docs/results/<task>/`` (and redraws the task's figure)."""
+    ``docs/results/<task>/`` (and redraws the task's figure), that run only (``--only``): its
+    roots may hold another run's groups that are not all there yet."""
     groups_of: dict[tuple[str, str], list[Group]] = {}
     for group in plan:
         if group.variant:  # kept where it is: docs/results/<task>/ holds the paper's runs
@@ -423,7 +424,8 @@ def publish_commands(plan: list[Group], out: Path, kept: Path) -> list[str]:
     for (task, name), groups in groups_of.items():
         if all(group_state(g, out, kept) == "kept" for g in groups):
             roots = " ".join(f"--runs {group_root(kept, g)}" for g in groups)
-            commands.append(f"{task}/{name}: python -m experiments.publish --task {task} {roots}")
+            command = f"python -m experiments.publish --task {task} {roots} --only {name}"
+            commands.append(f"{task}/{name}: {command}")
     return commands
 
 

@@ -814,6 +814,24 @@ def rewrite_tables(repo: Path, results: Path) -> list[Path]:
     return changed
 
 
+def check_only(task: str, roots: list[Path], names: list[str] | None) -> None:
+    """``--only``: a one-line error, before anything is written, for each named run that no
+    ``<root>/<task>/`` holds with ``metrics.jsonl``."""
+    found = {
+        run.name
+        for root in roots
+        if (root / task).is_dir()
+        for run in (root / task).iterdir()
+        if (run / "metrics.jsonl").exists()
+    }
+    if names and (missing := sorted(set(names) - found)):
+        where = ", ".join(str(r / task) for r in roots)
+        raise SystemExit(
+            f"error: --only {', '.join(missing)}: no such run with metrics.jsonl under {where} "
+            f"(found: {', '.join(sorted(found)) or 'none'})"
+        )
+
+
 def main(argv: list[str] | None = None) -> int:
     """Entry point: publish one task's results, or (``--tables-only``) rewrite the docs' tables."""
     parser = argparse.ArgumentParser(
@@ -827,6 +845,13 @@ def main(argv: list[str] | None = None) -> int:
         action="append",
         help="sweep output root (default: runs/); repeat it to merge a sweep run in seed groups "
         "(--runs runs/seed0 --runs runs/seed2 ...) into one run per method",
+    )
+    parser.add_argument(
+        "--only",
+        action="append",
+        metavar="RUN",
+        help="publish only this run directory (e.g. autosafe; repeatable): a method whose "
+        "seed groups are all there, while another method's are not",
     )
     parser.add_argument("--to", default="docs/results", help="destination root (docs/results)")
     parser.add_argument("--images", default="docs/images", help="figure directory (docs/images)")
@@ -850,7 +875,9 @@ def main(argv: list[str] | None = None) -> int:
     if args.task is None:
         parser.error("--task is required (or --tables-only)")
     try:
-        published = publish_task(args.task, [Path(r) for r in args.runs or ["runs"]], Path(args.to))
+        roots = [Path(r) for r in args.runs or ["runs"]]
+        check_only(args.task, roots, args.only)
+        published = publish_task(args.task, roots, Path(args.to), args.only)
     except ValueError as error:
         print(f"error: {error}", file=sys.stderr)
         return 1

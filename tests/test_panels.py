@@ -122,11 +122,8 @@ def test_training_skips_kept_groups_runs_the_rest_and_keeps_each(tmp_path, monke
     commands = panels.publish_commands(GROUPS, new_out, kept)
     publish = "python -m experiments.publish --task quadrotor"
     both = f"--runs {kept / 'seed0'} --runs {kept / 'seed2'}"
-    assert f"quadrotor/autosafe: {publish} {both}" in commands
-    assert (
-        f"quadrotor/sac: python -m experiments.publish --task quadrotor --runs {kept / 'seed2'}"
-        in commands
-    )
+    assert f"quadrotor/autosafe: {publish} {both} --only autosafe" in commands
+    assert f"quadrotor/sac: {publish} --runs {kept / 'seed2'} --only sac" in commands
 
 
 def test_a_failing_sweep_stops_the_plan_with_its_code(tmp_path, monkeypatch, capsys):

@@ -156,6 +156,26 @@ def test_publish_merges_seed_groups_into_one_run_per_method(tmp_path, capsys):
     assert not (merged / "done.json").exists()
 
 
+def test_publish_only_one_run_leaves_the_others_groups_where_they_are(tmp_path, capsys):
+    """The quadrotor's AutoSafe has all its groups while SAC has seed 4 only: ``--only
+    autosafe`` merges AutoSafe and publishes no one-seed SAC; an unknown run is named."""
+    from experiments.publish import main
+
+    for first, seeds in ((0, 2), (2, 2), (4, 1)):
+        write_group(tmp_path / f"seed{first}", "autosafe", first, seeds)
+    write_group(tmp_path / "seed4", "sac", 4, 1)
+    roots = [a for f in (0, 2, 4) for a in ("--runs", str(tmp_path / f"seed{f}"))]
+    docs = tmp_path / "docs"
+    args = ["--task", "quadrotor", "--to", str(docs), "--no-figure", *roots]
+    assert main([*args, "--only", "autosafe"]) == 0
+    assert sorted(p.name for p in (docs / "quadrotor").iterdir()) == ["autosafe"]
+    capsys.readouterr()
+    with pytest.raises(
+        SystemExit, match=r"--only simplex: no such run .* \(found: autosafe, sac\)"
+    ):
+        main([*args, "--only", "simplex"])
+
+
 @pytest.mark.parametrize(
     "second, message",
     [
