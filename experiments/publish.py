@@ -832,8 +832,8 @@ def check_only(task: str, roots: list[Path], names: list[str] | None) -> None:
         )
 
 
-def main(argv: list[str] | None = None) -> int:
-    """Entry point: publish one task's results, or (``--tables-only``) rewrite the docs' tables."""
+def build_parser() -> argparse.ArgumentParser:
+    """The CLI."""
     parser = argparse.ArgumentParser(
         prog="python -m experiments.publish",
         description=__doc__,
@@ -869,6 +869,12 @@ def main(argv: list[str] | None = None) -> int:
         "--check", action="store_true", help="with --tables-only: write nothing, exit 1 if stale"
     )
     parser.add_argument("--repo", default=".", help="where README.md and docs/ are (default .)")
+    return parser
+
+
+def main(argv: list[str] | None = None) -> int:
+    """Entry point: publish one task's results, or (``--tables-only``) rewrite the docs' tables."""
+    parser = build_parser()
     args = parser.parse_args(argv)
     if args.tables_only:
         return tables_main(Path(args.repo), Path(args.to), args.check)
