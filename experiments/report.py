@@ -828,6 +828,24 @@ def warmup_check(results: Path, with_warmup: Run | None) -> tuple[Check, list[Mi
     return Check(WARMUP_CLAIM, verdict, reason), missing
 
 
+def partial_panel_notes(results: Path, task: str, runs: dict[str, Run]) -> list[str]:
+    """What a Figure 4 panel without a comparison does hold: the methods already published at
+    the paper's budget (``runs``: method -> Run) and, where there are some, its pilot runs."""
+    label, notes = TASK_LABELS[task], []
+    if runs:
+        names = ", ".join(LABELS.get(m, m) for m in runs)
+        notes.append(
+            f"Published at the paper's budget so far for {label}: {names} (under {task}/); "
+            "the claims wait for a baseline beside AutoSafe."
+        )
+    if (results / "pilot" / task).is_dir():
+        notes.append(
+            f"Pilot runs for {label} are under pilot/{task}/ (not at the paper's budget; "
+            "docs/results.md describes them)."
+        )
+    return notes
+
+
 def figure4_section(results: Path, task: str) -> Section:
     """Figure 4's panel for ``task`` with §6.1's two claims about it (three on the quadruped:
     its warm-up remark too)."""
@@ -854,17 +872,15 @@ def figure4_section(results: Path, task: str) -> Section:
     if "autosafe" not in runs or len(runs) < 2:
         why = f"no AutoSafe run beside a baseline under {task}/"
         checks = [missing_check(c, why) for c in (FIGURE4_CLAIM, simplex_claim(task))] + extra
-        pilot = results / "pilot" / task
-        notes = (
-            [
-                f"Only pilot runs exist for {label} (under pilot/{task}/, not at the paper's "
-                "budget; docs/results.md describes them)."
-            ]
-            if pilot.is_dir()
-            else []
-        )
         return Section(
-            f"fig4-{task}", title, " ".join(claims), checks, notes=notes, missing=missing
+            f"fig4-{task}",
+            title,
+            " ".join(claims),
+            checks,
+            notes=partial_panel_notes(results, task, runs),
+            figures=[curves_figure(label, runs)] if runs else [],
+            tables=[outcome_table(f"{label}: the methods published so far", runs)] if runs else [],
+            missing=missing,
         )
     checks = [autosafe_best_check(runs), simplex_check(task, runs), *extra]
     return Section(

@@ -161,6 +161,22 @@ def test_missing_items_are_listed_with_their_commands(page):
     assert "E.2 on cart-pole: autosafe-linear, autosafe-exp" in missing
 
 
+def test_a_panel_with_autosafe_alone_shows_it_and_waits_for_a_baseline(tmp_path):
+    """The quadrotor with only AutoSafe published: its curve and numbers are shown, the claims
+    stay missing (nothing to compare with), and the six absent methods are listed."""
+    results = fixture_results(tmp_path / "results")
+    returns = [[100, 600, 900], [120, 620, 910]]
+    write_run(results, "quadrotor", "autosafe", eval_return=returns, train_violations=[[0] * 3] * 2)
+    quadrotor = section(build(results, tmp_path), "fig4-quadrotor")
+    assert 'data-verdict="missing"' in quadrotor
+    assert "budget so far for quadrotor: AutoSafe (under quadrotor/)" in quadrotor
+    assert "905 ± 5" in quadrotor and len(images(quadrotor)) == 1
+    assert "sac, simplex, adalam, residual, lyapunov, lagrangian" in quadrotor
+    assert not images(
+        section(build(fixture_results(tmp_path / "empty"), tmp_path), "fig4-quadrotor")
+    )
+
+
 def test_page_references_nothing_outside_itself(page):
     targets = re.findall(r'(?:src|href)\s*=\s*["\']([^"\']*)', page)
     assert targets
