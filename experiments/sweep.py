@@ -29,6 +29,9 @@ from autosafe_jax.tasks import task_names
 # the temperature ablations (E.2) run when named in --methods.
 PAPER_METHODS = ("autosafe", "sac", "simplex", "adalam", "residual", "lyapunov", "lagrangian")
 DEFAULT_DEVICES = 2
+# A compile cache for every sweep that names none (one for all of a user's results, or a test
+# session's); ``--compile-cache`` wins over it.
+CACHE_VARIABLE = "AUTOSAFE_COMPILE_CACHE"
 
 
 def use_cpu_devices(count: int) -> None:
@@ -183,9 +186,18 @@ def add_output_options(parser: argparse.ArgumentParser) -> None:
     parser.add_argument(
         "--compile-cache",
         default=None,
-        help="persistent XLA cache directory (default <out>/.jax_cache): a resumed or repeated "
-        "run loads its compiled chunk from it instead of compiling again; 'none' disables it",
+        help="persistent XLA cache directory (default $AUTOSAFE_COMPILE_CACHE if set, else "
+        "<out>/.jax_cache): a resumed or repeated run loads its compiled chunk from it instead "
+        "of compiling again; 'none' disables it",
     )
+
+
+def compile_cache_dir(given: str | None, out: Path) -> Path | None:
+    """Where a sweep keeps compiled programs: ``--compile-cache`` (``given``), else
+    ``$AUTOSAFE_COMPILE_CACHE``, else ``<out>/.jax_cache``; None when the one that applies is
+    'none' (no cache)."""
+    chosen = given or os.environ.get(CACHE_VARIABLE) or str(out / ".jax_cache")
+    return None if chosen == "none" else Path(chosen)
 
 
 def add_cluster_options(parser: argparse.ArgumentParser) -> None:
@@ -541,8 +553,9 @@ def main(argv: list[str] | None = None) -> int:
     from autosafe_jax.runner import enable_compile_cache
 
     argv_used = sys.argv[1:] if argv is None else argv
-    if args.compile_cache != "none":
-        enable_compile_cache(args.compile_cache or out / ".jax_cache")
+    cache = compile_cache_dir(args.compile_cache, out)
+    if cache is not None:
+        enable_compile_cache(cache)
     started = time.perf_counter()
     run_dirs = [out / args.task / run_name(c) for c in configs]
     left = [seed_steps_left(c, d) for c, d in zip(configs, run_dirs, strict=True)]

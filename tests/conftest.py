@@ -1,7 +1,8 @@
 """The test session's one persistent compilation cache: a program that several tests compile
 (the same smoke configuration, trained again to check a resume or a fault) is compiled once.
-Set at import, before any test module compiles; shared by the session's workers; removed when
-the session ends."""
+Set at import, before any test module compiles; shared by the session's workers and, through
+``AUTOSAFE_COMPILE_CACHE``, by every sweep a test starts in a process of its own that names no
+cache; removed when the session ends."""
 
 from __future__ import annotations
 
@@ -21,6 +22,7 @@ if _VARIABLE not in os.environ:
     os.environ[_VARIABLE] = tempfile.mkdtemp(prefix="autosafe-test-jax-cache-")
     atexit.register(shutil.rmtree, os.environ[_VARIABLE], ignore_errors=True)
 enable_compile_cache(os.environ[_VARIABLE])
+os.environ.setdefault("AUTOSAFE_COMPILE_CACHE", os.environ[_VARIABLE])
 
 
 def pytest_configure(config):

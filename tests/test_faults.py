@@ -96,10 +96,13 @@ def test_a_second_sweep_on_the_same_out_exits_with_one_line(tmp_path):
     assert "Traceback" not in done.stderr
 
 
-def _sweep(out: Path, methods: str = "sac") -> list[str]:
+def _sweep(out: Path | None, methods: str = "sac") -> list[str]:
+    """A three-chunk glucose sweep (``--out`` left off when ``out`` is None). Every test here
+    trains the same program, which the session's compile cache (conftest) then compiles once."""
     args = ["--task", "glucose", "--methods", methods, "--seeds", "1", "--steps", "1500"]
     chunks = ["--chunk-steps", "500", "--warmup-steps", "100", "--devices", "1", "--no-plot"]
-    return [sys.executable, "-m", "experiments.sweep", *args, *chunks, "--out", str(out)]
+    where = [] if out is None else ["--out", str(out)]
+    return [sys.executable, "-m", "experiments.sweep", *args, *chunks, *where]
 
 
 @pytest.mark.parametrize(
@@ -221,11 +224,9 @@ def test_a_full_disk_ends_the_sweep_with_one_line_and_the_rerun_finishes(tmp_pat
     mnt, logs = tmp_path / "mnt", tmp_path / "logs"
     mnt.mkdir()
     logs.mkdir()
-    args = ["--task", "glucose", "--methods", "sac", "--seeds", "1", "--steps", "1000"]
-    sweep = [sys.executable, "-m", "experiments.sweep", *args, "--chunk-steps", "500"]
-    sweep += ["--warmup-steps", "100", "--devices", "1", "--no-plot", "--compile-cache", "none"]
+    # The compile cache (the session's, conftest) lies outside the small disk.
     env = {**os.environ, "MNT": str(mnt), "LOGS": str(logs)}
-    script = ["unshare", "-rm", "sh", "-c", FULL_DISK_SCRIPT, "sh", *sweep]
+    script = ["unshare", "-rm", "sh", "-c", FULL_DISK_SCRIPT, "sh", *_sweep(None)]
     subprocess.run(script, cwd=ROOT, env=env, check=True, timeout=600)
     first = (logs / "first.err").read_text()
     assert (logs / "first.rc").read_text().strip() == "1", first
@@ -238,7 +239,7 @@ def test_a_full_disk_ends_the_sweep_with_one_line_and_the_rerun_finishes(tmp_pat
     assert (logs / "second.rc").read_text().strip() == "0", second
     assert "resuming after chunk 0" in second and "damaged" not in second
     rows = read_metrics(logs)
-    assert [r["chunk"] for r in rows] == [0, 1]
+    assert [r["chunk"] for r in rows] == [0, 1, 2]
 
 
 def test_a_write_that_fails_midway_is_reported_once_and_its_partial_checkpoint_removed(

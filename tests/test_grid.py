@@ -79,15 +79,20 @@ def test_stacked_state_update_and_cost_weight_follow_the_member():
     np.testing.assert_allclose(new["state"]["lam"], learned.update_state({"lam": 0.5}, ctx)["lam"])
 
 
+# Both run tests train these sizes, so AutoSafe's run alone is compiled once (conftest's cache).
+CHUNKS = dict(total_steps=200, chunk_steps=100)
+
+
 def _configs(names, **overrides):
     return [smoke_config("cartpole", n, seeds=2, **overrides) for n in names]
 
 
 def test_a_member_in_the_grid_agrees_with_its_run_alone(tmp_path):
-    """SAC and Lyapunov over a whole smoke run (150 updates, two chunks) agree to float
-    rounding; AutoSafe agrees over its first chunk (50 updates) and stays without violations."""
-    names = ("sac", "lyapunov", "autosafe")
-    configs = _configs(names, total_steps=200, chunk_steps=100)
+    """Lyapunov (SAC's update with a shaped reward) over a whole smoke run (150 updates, two
+    chunks) agrees to float rounding; AutoSafe agrees over its first chunk (50 updates) and
+    stays without violations."""
+    names = ("lyapunov", "autosafe")
+    configs = _configs(names, **CHUNKS)
     grid = run_grid(configs, [tmp_path / "grid" / n for n in names], log=print)
     keys = ("eval_return", "lam_mean", "critic_loss", "train_return", "actor_loss")
     for m, name in enumerate(names):
@@ -115,14 +120,14 @@ def test_a_member_in_the_grid_agrees_with_its_run_alone(tmp_path):
 
 def test_grid_run_directories_resume_alone_or_as_grid_and_load(tmp_path):
     names = ("autosafe", "simplex")
-    configs = _configs(names, total_steps=400)
+    configs = _configs(names, **CHUNKS)
     dirs = [tmp_path / n for n in names]
     run_grid(configs, dirs, log=lambda _: None, max_chunks=1)
     assert [len(read_metrics(d)) for d in dirs] == [2, 2]
     assert group_runs(configs, dirs) == [[0, 1]]  # both after chunk 0
     # One member finishes alone (a grid-made checkpoint holds only its seeds: 2, not padded).
     alone = run(configs[0], dirs[0], log=lambda _: None)
-    assert [r["step"] for r in alone] == [200, 200, 400, 400]
+    assert [r["step"] for r in alone] == [100, 100, 200, 200]
     assert group_runs(configs, dirs) == [[1]]
     run_grid([configs[1]], [dirs[1]], log=lambda _: None)  # a grid of one resumes too
     done = json.loads((dirs[1] / "done.json").read_text())

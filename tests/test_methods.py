@@ -285,15 +285,17 @@ def test_cbf_filter_matches_cvxpy_on_random_feasible_instances(m):
 @pytest.mark.parametrize("m", [1, 3])
 def test_cbf_infeasible_instances_use_the_penalised_fallback_and_are_counted(m):
     rng = np.random.default_rng(10 + m)
+    # Jitted once: eager calls would trace the solver's loops again on every instance.
+    solve = jax.jit(cbf.filter_1d if m == 1 else cbf.filter_qp)
+    batched = jax.jit(cbf.cbf_filter)
     for _ in range(10):
         a_theta, G, r, low, high = _random_instance(rng, m, p=4, feasible=False)
         f32 = lambda x: jnp.asarray(x, jnp.float32)  # noqa: E731
-        solve = cbf.filter_1d if m == 1 else cbf.filter_qp
         action = np.asarray(solve(f32(a_theta), f32(G), f32(r), f32(low), f32(high)))
         reference = _cvxpy_filter(a_theta, G, r, low, high, penalty=cbf.PENALTY)
         np.testing.assert_allclose(action, reference, atol=2e-3)
         # through the batched filter (rows r = r0 + R e with R = 0): counted as infeasible
-        _, flags = cbf.cbf_filter(
+        _, flags = batched(
             f32(np.stack([a_theta, a_theta])),
             jnp.zeros((2, 2)),
             f32(G),

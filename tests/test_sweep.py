@@ -3,6 +3,7 @@
 import json
 import subprocess
 import sys
+from pathlib import Path
 
 import pytest
 
@@ -164,3 +165,16 @@ def test_bad_env_settings_are_one_line_errors_naming_them(task, setting, message
     args = build_parser().parse_args(["--task", task, "--env", setting])
     with pytest.raises(SystemExit, match=message):
         sweep_config(args, "sac")
+
+
+def test_the_compile_cache_is_the_option_else_the_variable_else_under_out(monkeypatch, tmp_path):
+    from experiments.sweep import CACHE_VARIABLE, compile_cache_dir
+
+    monkeypatch.delenv(CACHE_VARIABLE, raising=False)
+    assert compile_cache_dir(None, tmp_path) == tmp_path / ".jax_cache"
+    assert compile_cache_dir("none", tmp_path) is None
+    monkeypatch.setenv(CACHE_VARIABLE, str(tmp_path / "shared"))
+    assert compile_cache_dir(None, tmp_path) == tmp_path / "shared"
+    assert compile_cache_dir("mine", tmp_path) == Path("mine")
+    monkeypatch.setenv(CACHE_VARIABLE, "none")
+    assert compile_cache_dir(None, tmp_path) is None
