@@ -1226,14 +1226,22 @@ def bound_note(task: str, run: Run) -> str | None:
     z_half, z_tenth = lam_half_point(t_max), float(np.log1p(0.1 * np.expm1(t_max)) / t_max)
     finals = final(run, "T_mean").values
     slope = head_slope_share(AT_BOUND_SHARE * t_max, t_min, t_max)
+    # Where no seed ends at the bound, the data set the final ramps: the bound held T only
+    # for a while, and what it means at the end does not apply.
+    held = (
+        f"There the bound, not the data, sets the ramp: at T >= {AT_BOUND_SHARE:g} t_max the "
+        f"tanh head passes at most {100 * slope:.1f} % of its mid-range gradient, and T cannot "
+        "ask for a sharper ramp. "
+        if at_end
+        else "No seed ends there: the bound held T only for a while, and the final ramps are "
+        "the data's. "
+    )
     return (
         f"{TASK_LABELS[task]}: T ends at its upper bound {t_max:g} on {at_end} of {run.seeds} "
         f"seeds ({ever} reached it at some chunk). At T = {t_max:g} the ramp is as sharp as it "
         f"can be: lam stays below 0.1 up to z = e'Pe = {z_tenth:.3f} and reaches 0.5 only at "
         f"z = {z_half:.3f}, so the safe controller has a say only in the envelope's outer "
-        f"shell. There the bound, not the data, sets the ramp: at T >= {AT_BOUND_SHARE:g} t_max "
-        f"the tanh head passes at most {100 * slope:.1f} % of its mid-range gradient, and T "
-        f"cannot ask for a sharper ramp. The seed with the lowest "
+        f"shell. {held}The seed with the lowest "
         f"final T ({min(finals):.3g}) reaches lam = 0.5 at z = {lam_half_point(min(finals)):.3f}."
     )
 

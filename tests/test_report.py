@@ -177,6 +177,24 @@ def test_a_panel_with_autosafe_alone_shows_it_and_waits_for_a_baseline(tmp_path)
     )
 
 
+def test_the_bound_explains_the_ramp_only_where_a_seed_ends_at_it(page, tmp_path):
+    """Cart-pole's seed 1 ends at T = 25: the bound sets its ramp. A quadrotor run whose T
+    touched 25 and fell back gets the note without that reading."""
+    assert "There the bound, not the data, sets the ramp" in section(page, "e4")
+    results = tmp_path / "results"
+    write_run(
+        results,
+        "quadrotor",
+        "autosafe",
+        eval_return=[[1, 2, 3]] * 2,
+        train_violations=[[0] * 3] * 2,
+        T_mean=[[20, 25, 18], [21, 24.9, 17]],
+    )
+    e4 = section(build(results, tmp_path), "e4")
+    assert "quadrotor: T ends at its upper bound 25 on 0 of 2 seeds (2 reached it" in e4
+    assert "No seed ends there" in e4 and "the bound, not the data" not in e4
+
+
 def test_page_references_nothing_outside_itself(page):
     targets = re.findall(r'(?:src|href)\s*=\s*["\']([^"\']*)', page)
     assert targets
