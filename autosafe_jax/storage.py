@@ -217,21 +217,30 @@ def _wait_for_quiet(
 
 def _pass_on(text: str, log_path: Path | None) -> Path | None:
     """Show ``text`` on stderr, or keep it in ``log_path`` (in the system's temporary directory
-    when that disk is the one that is full); returns where it was kept."""
-    kept = None
-    if text and log_path is not None:
-        try:
-            log_path.write_text(text)
-            kept = log_path
-        except OSError:
-            fd, name = tempfile.mkstemp(prefix=f"{log_path.stem}-", suffix=".log")
-            with os.fdopen(fd, "w") as spare:
-                spare.write(text)
-            kept = Path(name)
-    if text and (log_path is None or os.environ.get("AUTOSAFE_VERBOSE") == "1"):
+    when that disk is the one that is full; on stderr after all when neither can take it, a
+    file-size limit for one); returns where it was kept, None if nowhere."""
+    kept = _keep(text, log_path) if text and log_path is not None else None
+    if text and (kept is None or os.environ.get("AUTOSAFE_VERBOSE") == "1"):
         sys.stderr.write(text)
         sys.stderr.flush()
     return kept
+
+
+def _keep(text: str, log_path: Path) -> Path | None:
+    """Write ``text`` whole to ``log_path``, else to a new file in the temporary directory;
+    returns the file that holds it, None if neither write went through."""
+    try:
+        log_path.write_text(text)
+        return log_path
+    except OSError:
+        pass
+    try:
+        fd, name = tempfile.mkstemp(prefix=f"{log_path.stem}-", suffix=".log")
+        with os.fdopen(fd, "w") as spare:
+            spare.write(text)
+        return Path(name)
+    except OSError:
+        return None
 
 
 __all__ = [

@@ -243,7 +243,7 @@ def test_a_full_disk_ends_the_sweep_with_one_line_and_the_rerun_finishes(tmp_pat
 
 
 def test_a_write_that_fails_midway_is_reported_once_and_its_partial_checkpoint_removed(
-    tmp_path, capfd
+    tmp_path, capfd, monkeypatch
 ):
     """A file-size limit below the checkpoint's largest array file (the write then fails
     inside orbax's threads, past the free-space check): ``DiskFullError`` names the
@@ -251,10 +251,14 @@ def test_a_write_that_fails_midway_is_reported_once_and_its_partial_checkpoint_r
     the partial checkpoint is removed, and the run resumes and finishes once the limit is
     gone."""
     import resource
+    import tempfile
 
     from autosafe_jax.storage import DiskFullError
 
-    config = smoke_config("cartpole", "sac", total_steps=600)
+    monkeypatch.setattr(tempfile, "tempdir", str(tmp_path))  # a spare log stays in tmp_path
+    # Layers of 128: the largest array file (~0.7 MB) is cut at half its size, while the
+    # writer's messages (some 20 kB) fit under that limit whole.
+    config = smoke_config("cartpole", "sac", total_steps=600, hidden=(128, 128))
     run_dir = tmp_path / "run"
     run(config, run_dir, log=lambda _: None, max_chunks=1)
     limit = _largest_file(run_dir / "checkpoints" / "0" / "state").stat().st_size // 2
@@ -264,14 +268,16 @@ def test_a_write_that_fails_midway_is_reported_once_and_its_partial_checkpoint_r
     try:
         resource.setrlimit(resource.RLIMIT_FSIZE, (limit, hard))
         expected = r"could not write checkpoint 1 of \[cartpole/sac\].*File too large"
-        with pytest.raises(DiskFullError, match=expected):
+        with pytest.raises(DiskFullError, match=expected) as raised:
             run(config, run_dir, log=lambda _: None, max_chunks=1)
     finally:
         resource.setrlimit(resource.RLIMIT_FSIZE, (soft, hard))
         signal.signal(signal.SIGXFSZ, previous)
     error_text = capfd.readouterr().err
     assert "Traceback" not in error_text and "Event loop is closed" not in error_text
-    assert "Traceback" in (run_dir / "checkpoint_error.log").read_text()
+    kept = str(raised.value).rsplit("; the writer's own messages are in ", 1)
+    assert len(kept) == 2 and Path(kept[1]) == run_dir / "checkpoint_error.log", raised.value
+    assert "Traceback" in Path(kept[1]).read_text()
     assert sorted(p.name for p in (run_dir / "checkpoints").iterdir()) == ["0"]
     rows = run(config, run_dir, log=lambda _: None)
     assert [r["chunk"] for r in rows] == [0, 1, 2]
@@ -333,3 +339,21 @@ def test_the_stop_line_says_what_is_kept_and_what_is_trained_again():
     assert "inside chunk 3 (steps 1500-2000)" in later and later.endswith("checkpoint of chunk 2")
     done = stopped_text("[glucose/sac]", signal.SIGTERM, 3, 500, 3)
     assert done.endswith("after checkpointing chunk 3; nothing is lost")
+
+
+def test_messages_no_file_can_take_go_to_stderr_and_no_log_is_named(tmp_path, capfd, monkeypatch):
+    """Neither the log beside the run nor a spare one in the temporary directory can be
+    written (a file-size limit smaller than the text): the text is shown on stderr instead of
+    being lost, and no log is named."""
+    import tempfile
+
+    from autosafe_jax import storage
+
+    def refuse(*_args, **_kwargs):
+        raise OSError(27, "File too large")
+
+    monkeypatch.setattr(Path, "write_text", refuse)
+    monkeypatch.setattr(tempfile, "mkstemp", refuse)
+    assert storage._pass_on("Traceback: the writer\n", tmp_path / "checkpoint_error.log") is None
+    assert "Traceback: the writer" in capfd.readouterr().err
+    assert not list(tmp_path.iterdir())
