@@ -41,6 +41,7 @@ from autosafe_jax.runner import (
     SeedParallel,
     _manager,
     check_config,
+    jit_once,
     last_chunk,
     progress_line,
     quarantine,
@@ -96,7 +97,7 @@ class GridParallel(SeedParallel):
                 agent=ts.agent.replace(method_state={"member": member, "state": inner})
             )
 
-        self.init = jax.jit(self.sharded(init))
+        self.init = jit_once(self.sharded(init), self.devices)
 
     @property
     def runs(self) -> int:

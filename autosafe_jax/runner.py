@@ -77,6 +77,20 @@ def enable_compile_cache(path: str | Path) -> Path:
     return path
 
 
+# A run's fresh state is computed once, so on the CPU its program is compiled with LLVM's
+# lighter optimisation: about a third of the compile time, the same bits (the
+# initialisers' random draws are integer work; tests/test_train.py compares both).
+ONCE_COMPILER_OPTIONS = {"xla_backend_optimization_level": 1}
+
+
+def jit_once(fn: Callable, devices: list[Any]) -> Callable:
+    """``jax.jit(fn)`` for a program that runs once per run (its initial state): on CPU
+    devices compiled with ``ONCE_COMPILER_OPTIONS``, elsewhere as any other program."""
+    if all(d.platform == "cpu" for d in devices):
+        return jax.jit(fn, compiler_options=ONCE_COMPILER_OPTIONS)
+    return jax.jit(fn)
+
+
 def seed_keys(config: TrainConfig, padded: int) -> jax.Array:
     """(padded, 2) PRNG keys: seed i uses PRNGKey(config.seed + i); padding repeats the last."""
     ids = [config.seed + min(i, config.seeds - 1) for i in range(padded)]
@@ -105,7 +119,7 @@ class SeedParallel:
         self.spec = PartitionSpec("seed")
         self.sharding = NamedSharding(self.mesh, self.spec)
         sharded = self.sharded
-        self.init = jax.jit(sharded(trainer.init))
+        self.init = jit_once(sharded(trainer.init), self.devices)
         self.chunk = jax.jit(sharded(trainer.train_chunk), donate_argnums=0)
         # The host loop's pieces of a chunk: running sums, a segment of steps, the chunk's end.
         self.zero_sums = jax.jit(sharded(lambda step: trainer.zero_sums()))
