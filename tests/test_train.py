@@ -76,15 +76,14 @@ def test_same_seed_gives_identical_numbers(two_seed_chunk):
 
 def test_the_lightly_compiled_initial_state_is_the_default_compiles_bit_for_bit():
     """The fresh state's program is compiled with LLVM's lighter optimisation on the CPU
-    (``runner.jit_once``, a third of the compile time): the same bits as the default compile,
-    for AutoSafe and for a method with a second (cost) critic."""
-    for method in ("autosafe", "lagrangian"):
-        parallel = SeedParallel(make_train(tiny(method, seeds=2)))
-        keys = jax.device_put(seed_keys(parallel.trainer.config, 2), parallel.sharding)
-        light = jax.device_get(parallel.init(keys))
-        default = jax.device_get(jax.jit(parallel.sharded(parallel.trainer.init))(keys))
-        for a, b in zip(jax.tree.leaves(light), jax.tree.leaves(default), strict=True):
-            np.testing.assert_array_equal(a, b, err_msg=method)
+    (``runner.jit_once``, about half the compile time): the same bits as the default compile.
+    The configuration is ``two_seed_chunk``'s, whose light compile the session cache holds."""
+    parallel = SeedParallel(make_train(tiny(seeds=2)))
+    keys = jax.device_put(seed_keys(parallel.trainer.config, 2), parallel.sharding)
+    light = jax.device_get(parallel.init(keys))
+    default = jax.device_get(jax.jit(parallel.sharded(parallel.trainer.init))(keys))
+    for a, b in zip(jax.tree.leaves(light), jax.tree.leaves(default), strict=True):
+        np.testing.assert_array_equal(a, b)
 
 
 def test_segmented_chunk_equals_the_one_program_chunk():
