@@ -3,6 +3,8 @@
 from __future__ import annotations
 
 import dataclasses
+import json
+from pathlib import Path
 from typing import Any
 
 WARMUP_ACTIONS = ("uniform", "policy")
@@ -161,6 +163,18 @@ class TrainConfig:
         """Names of the fields whose values differ between ``self`` and ``other``."""
         a, b = self.to_dict(), other.to_dict()
         return [k for k in a if a[k] != b[k]]
+
+
+def read_run_config(run_dir: Path) -> TrainConfig:
+    """The ``TrainConfig`` of the run in ``run_dir`` (its ``config.json``); a one-line error
+    when there is no run there or the file is damaged."""
+    config_path = Path(run_dir) / "config.json"
+    if not config_path.exists():
+        raise FileNotFoundError(f"{run_dir} is not a run directory (no config.json)")
+    try:
+        return TrainConfig.from_dict(json.loads(config_path.read_text()))
+    except (ValueError, TypeError, KeyError) as error:
+        raise ValueError(f"{config_path} is damaged ({error}); cannot tell what ran") from None
 
 
 def check_method_hyperparameters(config: TrainConfig) -> None:

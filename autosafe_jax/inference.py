@@ -15,7 +15,6 @@ initial state and progress 1.
 
 from __future__ import annotations
 
-import json
 from pathlib import Path
 from typing import Any
 
@@ -24,7 +23,7 @@ import jax.numpy as jnp
 import orbax.checkpoint as ocp
 
 from autosafe_jax.ckpt_digest import usable_steps
-from autosafe_jax.config import TrainConfig
+from autosafe_jax.config import TrainConfig, read_run_config
 from autosafe_jax.methods import method_of
 from autosafe_jax.networks import Actor
 from autosafe_jax.policy import PolicyFn, policy_action
@@ -108,18 +107,6 @@ def newest_verified_step(manager: ocp.CheckpointManager) -> int:
     raise ValueError(f"no checkpoint in {directory} verifies ({reasons})")
 
 
-def run_config(run_dir: Path) -> TrainConfig:
-    """The ``TrainConfig`` of the run in ``run_dir``; a one-line error when there is no run
-    there or its ``config.json`` is damaged."""
-    config_path = run_dir / "config.json"
-    if not config_path.exists():
-        raise FileNotFoundError(f"{run_dir} is not a run directory (no config.json)")
-    try:
-        return TrainConfig.from_dict(json.loads(config_path.read_text()))
-    except (ValueError, TypeError, KeyError) as error:
-        raise ValueError(f"{config_path} is damaged ({error}); cannot tell what ran") from None
-
-
 def load_policy(run_dir: str | Path, seed_index: int = 0) -> LoadedPolicy:
     """Load the latest checkpointed policy of ``run_dir`` for seed ``seed_index``.
 
@@ -127,7 +114,7 @@ def load_policy(run_dir: str | Path, seed_index: int = 0) -> LoadedPolicy:
     of range, a checkpoint of another task or method, or one whose shapes do not match.
     """
     run_dir = Path(run_dir)
-    config = run_config(run_dir)
+    config = read_run_config(run_dir)
     if not 0 <= seed_index < config.seeds:
         raise ValueError(f"seed_index {seed_index} out of range: the run has {config.seeds} seeds")
     method = method_of(config)

@@ -78,8 +78,8 @@ def enable_compile_cache(path: str | Path) -> Path:
 
 
 # A run's fresh state is computed once, so on the CPU its program is compiled with LLVM's
-# lighter optimisation: about a third of the compile time, the same bits (the
-# initialisers' random draws are integer work; tests/test_train.py compares both).
+# lighter optimisation: about half the compile time (a quarter less on the quadruped), the
+# same bits (the initialisers' random draws are integer work; tests/test_train.py compares both).
 ONCE_COMPILER_OPTIONS = {"xla_backend_optimization_level": 1}
 
 

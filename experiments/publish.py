@@ -202,14 +202,17 @@ def summarise(run_dir: Path) -> dict:
         "violations": int(vio[:, -1].sum()),
         "violations_per_seed": [int(x) for x in vio[:, -1]],
         "finished": (run_dir / "done.json").exists(),
-        "matmul_dtype": run_config(run_dir).get("matmul_dtype", "float32"),
+        "matmul_dtype": matmul_dtype(run_dir),
     }
 
 
-def run_config(run_dir: Path) -> dict:
-    """The run's ``config.json`` as a dict ({} when it has none)."""
+def matmul_dtype(run_dir: Path) -> str:
+    """The products' dtype the run trained with. Read from ``config.json`` as plain fields: a
+    merged directory's config adds ``seed_groups``, so it is no ``TrainConfig``; a run without
+    one trained in float32, the only dtype before the field existed."""
     path = run_dir / "config.json"
-    return json.loads(path.read_text()) if path.exists() else {}
+    fields = json.loads(path.read_text()) if path.exists() else {}
+    return fields.get("matmul_dtype", "float32")
 
 
 # --- number formats -------------------------------------------------------------------------------
@@ -595,15 +598,13 @@ def precision_rows(plain: Path, bf16: Path) -> list[list[str]]:
     violations of each, then whether the bfloat16 run's mean return and mean violations per
     seed lie in the float32 seeds' range; it also names any configuration field the two
     differ in besides ``matmul_dtype``, and says when the bfloat16 run is unfinished."""
-    from autosafe_jax.config import TrainConfig
+    from autosafe_jax.config import read_run_config
 
     ref, new = summarise(plain), summarise(bf16)
     dtypes = (ref["matmul_dtype"], new["matmul_dtype"])
     if dtypes != PRODUCTS:
         raise ValueError(f"{plain} and {bf16} trained with {dtypes}, expected {PRODUCTS}")
-    configs = [
-        TrainConfig.from_dict(json.loads((d / "config.json").read_text())) for d in (plain, bf16)
-    ]
+    configs = [read_run_config(d) for d in (plain, bf16)]
     other = [f for f in configs[0].differences(configs[1]) if f != "matmul_dtype"]
     places = decimals([ref["final_return"], new["final_return"]])
     name = f"{plain.parent.name}/{LABELS.get(plain.name, plain.name)}"

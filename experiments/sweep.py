@@ -510,13 +510,9 @@ def plan_programs(
 
 def run_in_process(argv: list[str]) -> int:
     """Run the sweep of ``argv`` in a fresh Python process (a sweep sets the device count
-    before jax starts, so one process cannot run two with different layouts): its command is
-    printed first, a one-line error if it fails. Returns its exit code."""
-    print("python -m experiments.sweep " + shlex.join(argv), flush=True)
-    code = subprocess.run([sys.executable, "-m", "experiments.sweep", *argv]).returncode
-    if code:
-        print(f"error: that sweep exited with {code}; run again to resume", file=sys.stderr)
-    return code
+    before jax starts, so one process cannot run two with different layouts) and wait for it:
+    its command is printed first, a one-line error if it fails. Returns its exit code."""
+    return wait_in_process(start_in_process(argv))
 
 
 def start_in_process(argv: list[str]) -> subprocess.Popen:

@@ -1,12 +1,10 @@
 """The benchmark harness: the numpy cart-pole port used by the peers matches the JAX task, the
-pure helpers of ``experiments.bench``, and the grid section end to end at tiny sizes."""
+pure helpers of ``experiments.bench``, and its sections planned and written (measurements
+stubbed; the profile section and ``make bench-gpu``'s smoke run measure for real)."""
 
 from __future__ import annotations
 
 import json
-import subprocess
-import sys
-from pathlib import Path
 
 import jax
 import jax.numpy as jnp
@@ -23,9 +21,6 @@ from experiments.cartpole_np import (
     rk4_hold,
     violated,
 )
-
-ROOT = Path(__file__).parent.parent
-
 
 # The nominal plant, and the deployment demo's mismatched one (friction and heavier masses).
 PLANTS = [{}, {"cart_friction": 10.0, "pole_friction": 0.003, "cart_mass": 1.2, "pole_mass": 0.29}]
@@ -177,21 +172,37 @@ def test_grid_programs_and_the_sweep_rate_both_ways():
     assert failed["grid_speedup"] is None
 
 
-def test_quick_grid_section_writes_the_issue_keys_and_keeps_other_sections(tmp_path):
+def test_quick_grid_section_writes_the_issue_keys_and_keeps_other_sections(
+    tmp_path, monkeypatch, capsys
+):
+    """``--quick --only grid``: the grid's program and each method's alone are measured at the
+    quick sizes (the measurement itself, ``program_point`` in a worker, is what
+    ``make bench-gpu``'s smoke test runs), the issue's keys are written at the top level from
+    their ratio, and the sections measured before are kept."""
+    specs = []
+
+    def fake(spec, devices):
+        specs.append(spec)
+        runs = len(spec["methods"]) * spec["seeds"]
+        seconds = 2.0 if len(spec["methods"]) > 1 else 1.5  # the grid: 1.5x the single rate
+        timed = [seconds] * spec["timed_chunks"]
+        return {**spec, "runs": runs, "chunk_s": timed, "compile_s": 3.0}
+
+    monkeypatch.setattr(bench, "measure", fake)
     out = tmp_path / "bench.json"
     out.write_text(json.dumps({"meta": {"when": "earlier"}, "peak": {"kept": True}}))
-    done = subprocess.run(
-        [sys.executable, "-m", "experiments.bench", "--quick", "--only", "grid", "--out", str(out)],
-        capture_output=True,
-        text=True,
-        cwd=ROOT,
-    )
-    assert done.returncode == 0, done.stderr[-3000:]
+    bench.main(["--quick", "--only", "grid", "--out", str(out)])
+    assert [s["methods"] for s in specs] == [["autosafe", "sac"], ["autosafe"], ["sac"]]
+    assert all(s["kind"] == "program" and s["task"] == "cartpole" for s in specs)
+    assert {(s["seeds"], s["chunk_steps"], s["timed_chunks"], s["buffer_size"]) for s in specs} == {
+        (2, 100, 1, 1000)
+    }
     result = json.loads(out.read_text())
     assert result["peak"] == {"kept": True} and result["meta"]["when"] == "earlier"
-    assert result["grid_speedup"] > 0 and result["grid_seed_steps_per_s"] > 0
-    assert result["single_seed_steps_per_s"] > 0 and "grid" in result["meta"]["measured"]
-    assert "grid_speedup" in done.stdout
+    assert result["grid_speedup"] == pytest.approx(1.5) and result["grid_seed_steps_per_s"] == 200
+    assert result["single_seed_steps_per_s"] == pytest.approx(400 / 3)
+    assert "grid" in result["meta"]["measured"] and "grid_speedup" in capsys.readouterr().out
+    assert bench.WORKERS["program"] is bench.program_point
 
 
 def test_the_scaling_table_of_another_task_trains_that_task_at_its_paper_buffer(monkeypatch):

@@ -2,7 +2,6 @@
 seeds 0-4 exactly once, and training skips, resumes and keeps groups by what is on disk."""
 
 import json
-import subprocess
 import sys
 from pathlib import Path
 
@@ -99,17 +98,31 @@ def finish(root: Path, group: Group, done: bool = True) -> None:
 GROUPS = [Group("quadrotor", ("autosafe",), 2, 0), Group("quadrotor", ("autosafe", "sac"), 1, 2)]
 
 
+def ended_process(sweep):
+    """A ``subprocess.Popen`` stand-in: ``sweep(cmd)`` runs at once (faking a sweep's files)
+    and gives the exit code that the process's ``wait`` returns."""
+
+    class Ended:
+        def __init__(self, cmd: list[str]):
+            self.args, self.code = cmd, sweep(cmd)
+
+        def wait(self) -> int:
+            return self.code
+
+    return Ended
+
+
 def test_training_skips_kept_groups_runs_the_rest_and_keeps_each(tmp_path, monkeypatch):
     out, kept = tmp_path / "out", tmp_path / "kept"
     calls = []
 
-    def sweep(cmd, **_):
+    def sweep(cmd):
         calls.append(cmd)
         first = int(cmd[cmd.index("--seed") + 1])
         finish(out, next(g for g in GROUPS if g.first == first))
-        return subprocess.CompletedProcess(cmd, 0)
+        return 0
 
-    monkeypatch.setattr(sweep_module.subprocess, "run", sweep)
+    monkeypatch.setattr(sweep_module.subprocess, "Popen", ended_process(sweep))
     finish(out, GROUPS[0])  # finished earlier, never kept: kept now, not trained again
     assert [group_state(g, out, kept) for g in GROUPS] == ["finished", "new"]
     assert panels.train(GROUPS, out, kept) == 0
@@ -127,9 +140,7 @@ def test_training_skips_kept_groups_runs_the_rest_and_keeps_each(tmp_path, monke
 
 
 def test_a_failing_sweep_stops_the_plan_with_its_code(tmp_path, monkeypatch, capsys):
-    monkeypatch.setattr(
-        sweep_module.subprocess, "run", lambda cmd, **_: subprocess.CompletedProcess(cmd, 3)
-    )
+    monkeypatch.setattr(sweep_module.subprocess, "Popen", ended_process(lambda cmd: 3))
     assert panels.train(GROUPS, tmp_path / "out", tmp_path / "kept") == 3
     assert "exited with 3; run again to resume" in capsys.readouterr().err
     assert not (tmp_path / "kept").exists()
