@@ -26,10 +26,11 @@ from experiments.sweep import build_parser, main
 
 ROOT = Path(__file__).parent.parent
 TASK = "cartpole"
-# Smoke sizes (autosafe_jax.config.SMOKE_SIZES) and 20 chunks, so that a run is still going
-# when the tests below kill its worker or its driver after the first checkpoint.
+# Smoke sizes (autosafe_jax.config.SMOKE_SIZES) and 10 chunks, so that a run is still going
+# when the tests below kill its worker or its driver after the first checkpoint (each chunk
+# takes some 0.4 s, most of it the checkpoint's write).
 SWEEP = [
-    "--task", TASK, "--seeds", "1", "--steps", "4000", "--chunk-steps", "200",
+    "--task", TASK, "--seeds", "1", "--steps", "2000", "--chunk-steps", "200",
     "--warmup-steps", "50", "--devices", "1", "--one-method-at-a-time", "--no-plot",
     "--set", "hidden=16,16", "--set", "batch_size=16", "--set", "buffer_size=1000",
     "--set", "eval_episodes=2", "--set", "episode_length=100", "--set", "insert_block=50",
@@ -309,9 +310,9 @@ def test_a_sweep_on_the_cluster_gives_the_local_sweeps_metrics_exactly(
     err = _finish(_driver(cluster, tmp_path, ",".join(METHODS), cache))
     for method in METHODS:
         rows = read_metrics(tmp_path / TASK / method)
-        assert len(rows) == 20 and rows == read_metrics(reference[0] / TASK / method), method
+        assert len(rows) == 10 and rows == read_metrics(reference[0] / TASK / method), method
         assert len(_attempts(tmp_path / TASK / ".cluster" / f"{method}.log")) == 1
-    assert "sweep (" in err and "2/2 runs finished | 8000/8000 seed-steps (100%)" in err
+    assert "sweep (" in err and "2/2 runs finished | 4000/4000 seed-steps (100%)" in err
 
 
 def test_a_killed_worker_is_retried_and_the_run_ends_with_the_uninterrupted_metrics(
