@@ -24,9 +24,7 @@ def bf16_dot(x: jax.Array, w: jax.Array) -> jax.Array:
     operands and accumulate in float32, which CPUs with AVX512-BF16 or AMX run at about twice
     the float32 rate; parameters, activations and the gradients returned stay float32.
     """
-    return jnp.dot(
-        x.astype(jnp.bfloat16), w.astype(jnp.bfloat16), preferred_element_type=jnp.float32
-    )
+    return _bf16_dot_fwd(x, w)[0]
 
 
 def _bf16_dot_fwd(x: jax.Array, w: jax.Array) -> tuple[jax.Array, tuple[jax.Array, jax.Array]]:

@@ -1,6 +1,6 @@
 """The benchmark harness: the numpy cart-pole port used by the peers matches the JAX task, the
-pure helpers of ``experiments.bench``, and its sections planned and written (measurements
-stubbed; the profile section and ``make bench-gpu``'s smoke run measure for real)."""
+pure helpers of ``experiments.bench``, and its sections planned and written with the
+measurements stubbed (the profile section and ``make bench-gpu``'s smoke run measure for real)."""
 
 from __future__ import annotations
 
