@@ -16,7 +16,7 @@ CLUSTER ?=
 # --devices defaults to the same 2).
 HOST_DEVICES ?= --xla_force_host_platform_device_count=2
 
-.PHONY: install test lint sweep panels plot publish report bench bench-precision bench-gpu bench-peer deploy-demo mismatch envelopes verify-envelopes show clean
+.PHONY: install test test-slow lint sweep panels plot publish report bench bench-precision bench-gpu bench-peer deploy-demo mismatch envelopes verify-envelopes show clean
 
 install: $(STAMP)
 
@@ -30,6 +30,11 @@ $(STAMP): pyproject.toml
 # Two workers, one per core; a test file stays on one worker so its module fixtures compile once.
 test: $(STAMP)
 	$(PY) -m pytest tests -n 2 --dist loadfile
+
+# The tests marked slow, which make test skips: the quadruped under Brax's trainers and in ONNX,
+# and the end-to-end runs of make bench's sections (tests/conftest.py).
+test-slow: $(STAMP)
+	$(PY) -m pytest tests -n 2 --dist loadfile -m slow
 
 lint: $(STAMP)
 	$(VENV)/bin/ruff check .

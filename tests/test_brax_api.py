@@ -2,7 +2,8 @@
 
 Keys a wrapper adds to ``metrics`` / ``info`` survive ``step`` and an auto-reset step; Brax's
 ``wrap`` (Vmap, Episode, AutoReset) and ``EvalWrapper`` step every task; Brax's SAC and PPO
-train on them for a few hundred env steps (tiny networks) and report finite metrics.
+train on them for a few hundred env steps (tiny networks) and report finite metrics: each
+trainer on cart-pole, and each other task under one of them.
 
 The quadruped's (MJX) runs are ``@pytest.mark.slow`` and skipped by default: run them with
 ``pytest -m slow tests/test_brax_api.py`` or ``AUTOSAFE_SLOW=1 pytest tests/test_brax_api.py``.
@@ -141,8 +142,22 @@ def ppo_run(env: envs_mjx.SafeEnv) -> dict:
     return metrics
 
 
-@pytest.mark.parametrize("trainer", [sac_run, ppo_run], ids=["sac", "ppo"])
-@pytest.mark.parametrize("task", TASKS)
+# Every task already goes through Brax's wrappers above; here each trainer runs on cart-pole
+# and each ODE task under one trainer, which covers every task and every trainer's path without
+# compiling all six pairs (the quadruped, slow, runs under both).
+PAIRS = [
+    ("cartpole", sac_run),
+    ("cartpole", ppo_run),
+    ("glucose", ppo_run),
+    ("quadrotor", sac_run),
+    pytest.param("quadruped", sac_run, marks=SLOW),
+    pytest.param("quadruped", ppo_run, marks=SLOW),
+]
+
+
+@pytest.mark.parametrize(
+    ("task", "trainer"), PAIRS, ids=lambda v: v if isinstance(v, str) else v.__name__[:3]
+)
 def test_brax_trainers_run_on_our_tasks(task, trainer):
     """Brax's trainer, wrapping the task itself (``wrap``), finishes with finite metrics."""
     metrics = trainer(envs_mjx.make(task, episode_length=TRAIN_EPISODE))

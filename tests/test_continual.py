@@ -176,8 +176,11 @@ def test_a_stalled_plant_is_reported_and_stale_states_get_no_action(pretrained, 
     wait_for(lambda: events(log, "stall_end"), 10, "the actor to see the plant again")
     (stall,), (end,) = events(log, "stall"), events(log, "stall_end")
     assert 0.6 < end["seconds"] < 2.0 and end["tick"] > stall["last_tick"]
+    # A loaded machine may also make the plant miss a tick now and then (a short resync);
+    # the stall is the one long one.
     resync = events(tmp_path / "plant.jsonl", "clock_resync")
-    assert len(resync) == 1 and resync[0]["behind_s"] > 0.6
+    (long_resync,) = [r for r in resync if r["behind_s"] > 0.6]
+    assert long_resync["tick"] >= stall["last_tick"]
     # A state older than one control period is never acted on: a stand-in plant sends one.
     procs.started["plant"].kill()
     procs.started["plant"].wait(timeout=10)

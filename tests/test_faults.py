@@ -97,10 +97,12 @@ def test_a_second_sweep_on_the_same_out_exits_with_one_line(tmp_path):
 
 
 def _sweep(out: Path | None, methods: str = "sac") -> list[str]:
-    """A three-chunk glucose sweep (``--out`` left off when ``out`` is None). Every test here
-    trains the same program, which the session's compile cache (conftest) then compiles once."""
+    """A three-chunk glucose sweep (``--out`` left off when ``out`` is None) with layers of 32,
+    which train in half the time of the paper's. Every test here trains the same program,
+    which the session's compile cache (conftest) then compiles once."""
     args = ["--task", "glucose", "--methods", methods, "--seeds", "1", "--steps", "1500"]
     chunks = ["--chunk-steps", "500", "--warmup-steps", "100", "--devices", "1", "--no-plot"]
+    chunks += ["--set", "hidden=32,32"]
     where = [] if out is None else ["--out", str(out)]
     return [sys.executable, "-m", "experiments.sweep", *args, *chunks, *where]
 
@@ -206,7 +208,7 @@ def _can_mount_tmpfs() -> bool:
 
 FULL_DISK_SCRIPT = """
 set -u
-mount -t tmpfs -o size=6m tmpfs "$MNT"
+mount -t tmpfs -o size=1400k tmpfs "$MNT"
 "$@" --out "$MNT/out" 2> "$LOGS/first.err"; echo $? > "$LOGS/first.rc"
 ls -a "$MNT/out/glucose/sac/checkpoints" > "$LOGS/first.ls"
 mount -o remount,size=64m "$MNT"
@@ -217,10 +219,11 @@ cp "$MNT/out/glucose/sac/metrics.jsonl" "$LOGS/"
 
 @pytest.mark.skipif(not _can_mount_tmpfs(), reason="needs unshare -rm to mount a small tmpfs")
 def test_a_full_disk_ends_the_sweep_with_one_line_and_the_rerun_finishes(tmp_path):
-    """A real sweep on a 6 MiB tmpfs: checkpoint 0 fits, checkpoint 1 does not. The sweep
-    exits 1 with one line naming the checkpoint, the bytes and the free space; no traceback
-    and no temporary checkpoint is left; once the disk is larger the same command resumes from
-    checkpoint 0 and finishes with every chunk."""
+    """A real sweep on a 1400-KiB tmpfs: checkpoint 0 (some 400 KiB, and the 1-MiB margin
+    ``storage`` keeps free) fits, checkpoint 1 does not. The sweep exits 1 with one line naming
+    the checkpoint, the bytes and the free space; no traceback and no temporary checkpoint is
+    left; once the disk is larger the same command resumes from checkpoint 0 and finishes
+    with every chunk."""
     mnt, logs = tmp_path / "mnt", tmp_path / "logs"
     mnt.mkdir()
     logs.mkdir()

@@ -166,17 +166,17 @@ def run_bench_gpu(tmp_path: Path, *extra: str) -> tuple[dict, str]:
 
 
 def test_bench_gpu_smoke_writes_every_figure(tmp_path):
-    result, stdout = run_bench_gpu(tmp_path)
+    """The quadrotor alone (the panel's figure); every task goes through the same code."""
+    result, stdout = run_bench_gpu(tmp_path, "--tasks", "quadrotor")
     assert result["complete"] is True
     assert result["device"] and result["jax_version"] == jax.__version__
     assert result["meta"]["platform"] == "cpu"
-    for task in ("cartpole", "quadrotor"):
-        assert result[f"{task}_grid_seed_steps_per_s"] > 0
-        assert result[f"{task}_grid_compile_s"] > 0
-        grid = result["grids"][task]["2"]
-        assert grid["runs"] == 4 and grid["complete"]
-        for program in grid["programs"]:
-            assert program["seed_steps_per_s"] > 0 and program["compile_s"] > 0
+    assert result["quadrotor_grid_seed_steps_per_s"] > 0
+    assert result["quadrotor_grid_compile_s"] > 0 and "cartpole" not in result["grids"]
+    grid = result["grids"]["quadrotor"]["2"]
+    assert grid["runs"] == 4 and grid["complete"]
+    for program in grid["programs"]:
+        assert program["seed_steps_per_s"] > 0 and program["compile_s"] > 0
     rate = result["quadrotor_grid_seed_steps_per_s"]
     assert np.isclose(result["quadrotor_panel_hours"], 3.5e7 / rate / 3600)
     assert "quadrotor Figure-4 panel" in stdout and "seed-steps/s" in stdout

@@ -119,7 +119,8 @@ def test_a_member_in_the_grid_agrees_with_its_run_alone(tmp_path):
 
 
 def test_grid_run_directories_resume_alone_or_as_grid_and_load(tmp_path):
-    names = ("autosafe", "simplex")
+    # The grid and the first member alone are the test above's programs (the cache holds them).
+    names = ("lyapunov", "autosafe")
     configs = _configs(names, **CHUNKS)
     dirs = [tmp_path / n for n in names]
     run_grid(configs, dirs, log=lambda _: None, max_chunks=1)
@@ -131,7 +132,7 @@ def test_grid_run_directories_resume_alone_or_as_grid_and_load(tmp_path):
     assert group_runs(configs, dirs) == [[1]]
     run_grid([configs[1]], [dirs[1]], log=lambda _: None)  # a grid of one resumes too
     done = json.loads((dirs[1] / "done.json").read_text())
-    assert done["program"] == "simplex" and "program" not in json.loads(
+    assert done["program"] == "autosafe" and "program" not in json.loads(
         (dirs[0] / "done.json").read_text()
     )
     policy = load_policy(dirs[1], seed_index=1)

@@ -340,15 +340,18 @@ def test_cbf_rows_are_the_barrier_condition_on_the_linear_model(discrete):
 
 # One chunk that is the whole run, and a buffer just big enough for it.
 SIZES = dict(total_steps=300, chunk_steps=300, buffer_size=300)
+# The first 200-step chunk of tests/test_pinned.py's configuration, whose program (for the
+# methods pinned there) the session's compile cache then holds once for both files.
+PINNED_SIZES = dict(total_steps=600)
 _KEYS: dict[str, set[str]] = {}
 
 
 @pytest.mark.parametrize("name", method_names())
 def test_every_method_trains_on_cartpole_without_nan(name):
-    trainer = make_train(smoke_config("cartpole", name, **SIZES))
+    trainer = make_train(smoke_config("cartpole", name, **PINNED_SIZES))
     state, metrics = jax.jit(trainer.train_chunk)(trainer.init(jax.random.PRNGKey(0)))
     metrics = jax.device_get(metrics)
-    assert int(metrics["nan_step"]) == -1 and int(metrics["step"]) == 300
+    assert int(metrics["nan_step"]) == -1 and int(metrics["step"]) == 200
     assert all(np.all(np.isfinite(v)) for v in metrics.values()), metrics
     assert all(np.all(np.isfinite(x)) for x in jax.tree.leaves(state.agent))
     _KEYS.setdefault("first", set(metrics))
@@ -362,7 +365,7 @@ def test_every_method_trains_on_cartpole_without_nan(name):
         assert metrics["dual"] > 0.0 and metrics["cost_critic_loss"] > 0.0
     else:
         assert metrics["dual"] == 0.0
-    if name.startswith("adalam"):  # decays from 0.99 over these 300 steps (learned: stays)
+    if name.startswith("adalam"):  # decays from 0.99 over the 600 steps (learned: stays)
         assert metrics["lam_mean"] > 0.1 and metrics["intervention_rate"] > 0.0
     if name in ("sac", "lyapunov", "lagrangian"):
         assert metrics["correction_mean"] == 0.0

@@ -1,5 +1,5 @@
 """The per-op profile of the update (``experiments.profile_update``): HLO parsing, the categories
-of real compiled ops, and the bench section end to end."""
+of real compiled ops, and the bench section end to end (slow: ``make test-slow``)."""
 
 import json
 import subprocess
@@ -8,6 +8,7 @@ import sys
 import jax
 import jax.numpy as jnp
 import optax
+import pytest
 
 from experiments import profile_update as prof
 
@@ -66,6 +67,7 @@ def test_breakdown_shares_sum_to_one_and_reject_an_empty_profile():
         raise AssertionError("an empty profile was accepted")
 
 
+@pytest.mark.slow  # paper-size updates compiled, profiled, timed (a minute): make test-slow
 def test_bench_profile_and_chain_sections(tmp_path):
     out = tmp_path / "bench.json"
     cmd = [sys.executable, "-m", "experiments.bench", "--quick", "--only", "peak,profile"]
