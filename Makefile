@@ -29,7 +29,7 @@ $(STAMP): pyproject.toml
 
 # Two workers, one per core; a test file stays on one worker so its module fixtures compile once.
 test: $(STAMP)
-	$(PY) -m pytest tests -n 2 --dist loadfile
+	$(PY) -m pytest tests -n 2 --dist loadfile --durations=30
 
 # The tests marked slow, which make test skips: the quadruped under Brax's trainers and in ONNX,
 # and the end-to-end runs of make bench's sections (tests/conftest.py).

@@ -93,8 +93,9 @@ def require_space(directory: Path, needed: int, what: str) -> None:
     free = shutil.disk_usage(directory).free
     if free < needed + SPACE_MARGIN_BYTES:
         raise DiskFullError(
-            f"not enough space to write {what}: it needs about {_mib(needed)} in {directory} "
-            f"and that filesystem has {_mib(free)} free; free some space (finished chunks are "
+            f"not enough space to write {what}: it needs about {_mib(needed)} in {directory}, "
+            f"plus {_mib(SPACE_MARGIN_BYTES)} kept free for its metadata and metrics, and that "
+            f"filesystem has {_mib(free)} free; free some space (finished chunks are "
             "kept) and resume with the same command",
         )
 

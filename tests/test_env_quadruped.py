@@ -251,11 +251,17 @@ def test_grf_qp_infeasible_wrench_is_the_weighted_best_fit():
     np.testing.assert_allclose(wmap @ f.reshape(-1), wmap @ x.value, atol=0.05)
 
 
+# The single-step programs run a few steps each, so their compile is nearly all their time;
+# XLA's lowest backend optimisation compiles them a third faster (same HLO, plainer machine
+# code). The 30-s rollouts, which run thousands of steps, keep the default.
+FEW_STEPS = {"xla_backend_optimization_level": 0}
+
+
 @pytest.fixture(scope="module")
 def batch_step(env):
     """One compile of a batched (reset_at, step) pair, shared by the single-step tests."""
-    reset_at = jax.jit(jax.vmap(env.reset_at, in_axes=(0, 0, None)))
-    step = jax.jit(jax.vmap(env.step, in_axes=(0, 0, None)))
+    reset_at = jax.jit(jax.vmap(env.reset_at, in_axes=(0, 0, None)), compiler_options=FEW_STEPS)
+    step = jax.jit(jax.vmap(env.step, in_axes=(0, 0, None)), compiler_options=FEW_STEPS)
     return reset_at, step
 
 
@@ -387,7 +393,9 @@ def repeat_fns(env, batch_step):
     reset_at, step = batch_step
     first = functools.partial(jax.tree.map, lambda x: x[0])
     pair = functools.partial(jax.tree.map, lambda x: jnp.stack([x, x]))
-    batched_single = jax.jit(jax.vmap(lambda s, a: env.step(s, a, single)))
+    batched_single = jax.jit(
+        jax.vmap(lambda s, a: env.step(s, a, single)), compiler_options=FEW_STEPS
+    )
     return (
         lambda rng, e0: first(reset_at(pair(rng), pair(e0), held)),
         lambda s, a: first(step(pair(s), pair(a), held)),

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import os
+import re
 import signal
 import subprocess
 import sys
@@ -236,7 +237,9 @@ def test_a_full_disk_ends_the_sweep_with_one_line_and_the_rerun_finishes(tmp_pat
     assert "Traceback" not in first and len(first.splitlines()) <= 6, first
     last = first.strip().splitlines()[-1]
     assert last.startswith("error: not enough space to write checkpoint 1 of [glucose/sac]"), last
-    assert "MiB free" in last and "resume with the same command" in last
+    assert "plus 1.0 MiB kept free" in last and "resume with the same command" in last
+    needed = re.search(r"it needs about ([0-9.]+) MiB .* has [0-9.]+ MiB free", last)
+    assert needed and float(needed.group(1)) > 0, last  # checkpoint 0's size, not nothing
     assert (logs / "first.ls").read_text().split() == [".", "..", "0"]  # nothing partial
     second = (logs / "second.err").read_text()
     assert (logs / "second.rc").read_text().strip() == "0", second
@@ -259,12 +262,15 @@ def test_a_write_that_fails_midway_is_reported_once_and_its_partial_checkpoint_r
     from autosafe_jax.storage import DiskFullError
 
     monkeypatch.setattr(tempfile, "tempdir", str(tmp_path))  # a spare log stays in tmp_path
-    # Layers of 128: the largest array file (~0.7 MB) is cut at half its size, while the
-    # writer's messages (some 20 kB) fit under that limit whole.
-    config = smoke_config("cartpole", "sac", total_steps=600, hidden=(128, 128))
+    # orbax may spread one checkpoint's arrays over several data files, more of them on a
+    # loaded machine, so the limit is set against one array, not a file: with layers of 256,
+    # each twin-critic kernel (and its two Adam moments) is 512 KiB of float32 that compresses
+    # little and goes whole into one file, so a limit of 256 KiB stops that file, while the
+    # writer's messages (20-30 kB) and the metadata files (under 40 kB) fit under it whole.
+    config = smoke_config("cartpole", "sac", total_steps=600, hidden=(256, 256))
     run_dir = tmp_path / "run"
     run(config, run_dir, log=lambda _: None, max_chunks=1)
-    limit = _largest_file(run_dir / "checkpoints" / "0" / "state").stat().st_size // 2
+    limit = 256 * 1024
     soft, hard = resource.getrlimit(resource.RLIMIT_FSIZE)
     previous = signal.signal(signal.SIGXFSZ, signal.SIG_IGN)  # EFBIG instead of a kill
     capfd.readouterr()
