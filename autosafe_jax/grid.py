@@ -52,6 +52,7 @@ from autosafe_jax.runner import (
     usable_checkpoint,
     write_done,
 )
+from autosafe_jax.sittings import begin_sitting, note_chunk
 from autosafe_jax.stop import uninterrupted
 from autosafe_jax.train import TrainState, make_train
 
@@ -306,9 +307,13 @@ def train_grid(
     shown = dataclasses.replace(base, method=name, seeds=parallel.runs)
     progress = InChunkProgress(shown, log, later_seed_steps)
     progress.start(first_chunk * base.chunk_steps)
+    steps = parallel.runs * base.chunk_steps
+    sittings = [
+        begin_sitting(d, compile_s, steps, parallel.num_devices, log, name) for d in run_dirs
+    ]
 
     def keep(chunk: int, state: TrainState, metrics: dict, seconds: float) -> None:
-        rate = parallel.runs * base.chunk_steps / seconds
+        rate = steps / seconds
         with uninterrupted():  # every member keeps the chunk, or none does
             for m, (config, run_dir) in enumerate(zip(configs, run_dirs, strict=True)):
                 rows = record_chunk(
@@ -321,16 +326,14 @@ def train_grid(
                     histories[m],
                     config.seeds,
                 )
+                note_chunk(run_dir, sittings[m], chunk, seconds)
                 log(progress_line(config, rows, rate, later_seed_steps, program=shown))
 
     chunks = range(first_chunk, last_chunk(base, first_chunk, max_chunks))
-    chunk_s = train_chunks(
-        program, state, chunks, progress, keep, managers, label, base.chunk_steps
-    )
+    train_chunks(program, state, chunks, progress, keep, managers, label, base.chunk_steps)
     if chunks.stop == base.num_chunks:
-        steps = parallel.runs * base.chunk_steps
         for run_dir in run_dirs:
-            write_done(run_dir / "done.json", compile_s, chunk_s, steps, parallel.num_devices, name)
+            write_done(run_dir)
     for manager in managers:
         manager.close()
     return histories

@@ -38,6 +38,7 @@ from autosafe_jax.config import TrainConfig
 from autosafe_jax.host import cpu_model, host_fingerprint
 from autosafe_jax.native_noise import drop_native_noise
 from autosafe_jax.runlock import writer_lock
+from autosafe_jax.sittings import begin_sitting, done_summary, note_chunk, read_sittings
 from autosafe_jax.stop import RunInterrupted, stopped_text, uninterrupted
 from autosafe_jax.storage import (
     DiskFullError,
@@ -449,22 +450,21 @@ def train_run(
     )
     progress = InChunkProgress(config, log, later_seed_steps)
     progress.start(first_chunk * config.chunk_steps)
+    steps = config.seeds * config.chunk_steps
+    sitting = begin_sitting(run_dir, compile_s, steps, parallel.num_devices, log)
 
     def keep(chunk: int, state: TrainState, metrics: dict, seconds: float) -> None:
         rows = record_chunk(
             config, run_dir, manager, chunk, state, metrics, history, parallel.padded
         )
-        rate = config.seeds * config.chunk_steps / seconds
-        log(progress_line(config, rows, rate, later_seed_steps))
+        note_chunk(run_dir, sitting, chunk, seconds)
+        log(progress_line(config, rows, steps / seconds, later_seed_steps))
 
     chunks = range(first_chunk, last_chunk(config, first_chunk, max_chunks))
     label = f"[{config.task}/{config.method}]"
-    chunk_s = train_chunks(
-        compiled, state, chunks, progress, keep, [manager], label, config.chunk_steps
-    )
+    train_chunks(compiled, state, chunks, progress, keep, [manager], label, config.chunk_steps)
     if chunks.stop == config.num_chunks:
-        steps = config.seeds * config.chunk_steps
-        write_done(done_path, compile_s, chunk_s, steps, parallel.num_devices)
+        write_done(run_dir)
     manager.close()
     return history
 
@@ -478,17 +478,15 @@ def train_chunks(
     managers: list[ocp.CheckpointManager],
     label: str,
     chunk_steps: int,
-) -> list[float]:
+) -> None:
     """Train ``chunks`` of ``program`` from ``state`` (``progress`` between segments), handing
-    each to ``keep(chunk, state, host metrics, seconds)``; returns each chunk's seconds. On a
+    each to ``keep(chunk, state, host metrics, seconds)``. On a
     stop signal the ``managers`` are closed and ``RunInterrupted`` says where ``label`` stopped
     (the last manager's newest checkpoint: a grid's members save together)."""
-    chunk_s: list[float] = []
     chunk = chunks.start
     try:
         for chunk in chunks:
             state, metrics, seconds = timed_chunk(program, state, progress)
-            chunk_s.append(seconds)
             keep(chunk, state, metrics, seconds)
     except RunInterrupted as stop:
         saved = managers[-1].latest_step()
@@ -496,7 +494,6 @@ def train_chunks(
             manager.close()
         where = stopped_text(label, stop.signum, chunk, chunk_steps, saved)
         raise RunInterrupted(stop.signum, where) from None
-    return chunk_s
 
 
 def timed_chunk(
@@ -660,34 +657,16 @@ def failed_save(error: Exception, held: dict, directory: Path, chunk: int, what:
     )
 
 
-def write_done(
-    path: Path,
-    compile_s: float,
-    chunk_s: list[float],
-    seed_steps_per_chunk: int,
-    devices: int,
-    program: str | None = None,
-) -> None:
-    """``done.json`` of a finished run: compile time, mean chunk time, seed-steps/s of the
-    program that trained it (at the mean chunk time, and ``median_seed_steps_per_s`` at the
-    median one, which chunks slowed by other work on the machine move less), devices, the
-    CPU it ran on (``cpu``, and ``host``: the ``host_fingerprint``, since the numbers repeat
-    bit for bit only on the same kind of CPU), and ``program`` (the grid's methods, when it
-    shared one). chunk_s: the seconds of each chunk this process trained."""
-    mean = float(np.mean(chunk_s)) if chunk_s else None
-    median = float(np.median(chunk_s)) if chunk_s else None
-    summary = {
-        "compile_s": compile_s,
-        "mean_chunk_s": mean,
-        "seed_steps_per_s": seed_steps_per_chunk / mean if mean else None,
-        "median_seed_steps_per_s": seed_steps_per_chunk / median if median else None,
-        "devices": devices,
-        "cpu": cpu_model(),
-        "host": host_fingerprint(),
-    }
-    if program is not None:
-        summary["program"] = program
-    write_atomic(path, json.dumps(summary, indent=2) + "\n")
+def write_done(run_dir: Path) -> None:
+    """``done.json`` of a finished run: the timings of every sitting that trained it
+    (``sittings.done_summary``: compile time, mean chunk time, seed-steps/s over all timed
+    chunks and at the median one, which chunks slowed by other work on the machine move less,
+    devices, the grid's methods as ``program`` when it shared one), and the CPU it ran on
+    (``cpu``, and ``host``: the ``host_fingerprint``, since the numbers repeat bit for bit only
+    on the same kind of CPU)."""
+    summary = done_summary(read_sittings(run_dir))
+    summary.update(cpu=cpu_model(), host=host_fingerprint())
+    write_atomic(Path(run_dir) / "done.json", json.dumps(summary, indent=2) + "\n")
 
 
 def read_metrics(run_dir: str | Path) -> list[dict]:

@@ -29,6 +29,7 @@ from autosafe_jax.runner import (
     with_empty,
     without_empty,
 )
+from autosafe_jax.sittings import read_sittings
 from autosafe_jax.train import make_train
 
 
@@ -171,6 +172,14 @@ def test_resume_equals_uninterrupted_and_skips_finished(tmp_path):
     done = json.loads((split / "done.json").read_text())
     assert done["host"] == host_fingerprint() and done["cpu"] == cpu_model() != ""
     assert done["median_seed_steps_per_s"] > 0 and done["seed_steps_per_s"] > 0
+    # done.json covers both sittings, not only the last one.
+    last = config.num_chunks - 1
+    assert [s["chunks"] for s in done["sittings"]] == [[0, 0], [1, last]]
+    timed = [t for s in read_sittings(split) for t in s["chunk_s"].values()]
+    assert done["chunks_timed"] == config.num_chunks == len(timed)
+    assert done["mean_chunk_s"] == pytest.approx(np.mean(timed))
+    alone = json.loads((tmp_path / "whole" / "done.json").read_text())
+    assert [s["chunks"] for s in alone["sittings"]] == [[0, last]]
     assert run(config, split, log=lines.append) == whole
     assert "already finished" in lines[-1]
     stored = json.loads((split / "config.json").read_text())
