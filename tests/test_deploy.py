@@ -44,7 +44,8 @@ def probe_setup(method: str):
     params = Actor(hidden=(32, 32), action_size=1).init(jax.random.PRNGKey(1), jnp.zeros(features))
     params = jax.tree.map(lambda x: 3.0 * x, params)
     fn, env, constants = make_policy(config)
-    obs, e = probe_states(env, np.asarray(constants.P), 10_000)
+    # 2500 states (ONNX Runtime solves their QPs in some 3 s; 10^4 took 11 s).
+    obs, e = probe_states(env, np.asarray(constants.P), 2500)
     action, extras = jax.jit(fn, static_argnums=4)(params, obs, e, jax.random.PRNGKey(0), True)
     return config, params, constants, (obs, e), (np.asarray(action), extras)
 
@@ -155,7 +156,8 @@ def test_the_multi_d_cbf_policy_exports_to_onnx_and_numpy(tmp_path, task):
     params = jax.tree.map(lambda x: 3.0 * x, params)  # actions across the box
     (tmp_path / "policy.onnx").write_bytes(export_onnx(config, params))
     np.savez(tmp_path / "policy.npz", **export_arrays(config, params))
-    obs, e = probe_states(env, np.asarray(constants.P), 10_000)
+    # 2500 states (ONNX Runtime solves their QPs in some 3 s; 10^4 took 11 s).
+    obs, e = probe_states(env, np.asarray(constants.P), 2500)
     action, extras = jax.jit(fn, static_argnums=4)(params, obs, e, jax.random.PRNGKey(0), True)
     action, a_theta = np.asarray(action), np.asarray(extras["a_theta"], np.float64)
     span = float(np.max(np.asarray(constants.high - constants.low)))
@@ -167,7 +169,7 @@ def test_the_multi_d_cbf_policy_exports_to_onnx_and_numpy(tmp_path, task):
     )
     r = r0 + e.astype(np.float64) @ R.T
     # Float32 against the float64 optimum: we measured 1 of the quadrotor's 10^4 states beyond
-    # 1e-5 of the range (2.6e-5) and none of the quadruped's. The objective is never worse than
+    # 1e-5 of the range (2.6e-5) and none of the quadruped's; at most 3 of 2500 may be. The objective is never worse than
     # the optimum's by more than its change over one float32 rounding of the action (its slope
     # reaches rho |G| = 8e3 on the quadrotor's largest rows; we measured at most 0.14 of that).
     off = np.max(np.abs(numpy_action - action), axis=-1) > 1e-5 * span
