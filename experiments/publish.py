@@ -27,6 +27,7 @@ numbers cannot drift from the data (``tests/test_docs_tables.py`` checks that th
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import re
 import sys
@@ -35,7 +36,7 @@ from pathlib import Path
 
 import numpy as np
 
-from autosafe_jax.config import MATMUL_DTYPES
+from autosafe_jax.config import MATMUL_DTYPES, TrainConfig
 from autosafe_jax.storage import atomic_write
 
 RESULT_FILES = ("config.json", "metrics.jsonl", "done.json")
@@ -118,6 +119,14 @@ def read_result_files(run_dir: Path) -> dict[str, bytes]:
 GROUP_KEYS = ("seed", "seeds")
 
 
+def written_defaults() -> dict:
+    """``TrainConfig``'s field defaults as a ``config.json`` writes them (JSON types): a field
+    that an older run's config lacks (written before the field existed) took its default."""
+    fields = dataclasses.fields(TrainConfig)
+    given = {f.name: f.default for f in fields if f.default is not dataclasses.MISSING}
+    return json.loads(json.dumps(given))
+
+
 def merge_seed_groups(run_dirs: list[Path]) -> dict[str, bytes]:
     """One run's result files from the seed groups of one experiment (run directories whose
     configs agree except for ``seed`` and ``seeds``, and whose seeds together are one
@@ -126,11 +135,13 @@ def merge_seed_groups(run_dirs: list[Path]) -> dict[str, bytes]:
     can be repeated), and a ``done.json`` only when every group finished (times summed, the
     seed-steps/s of all of them together). Raises ``ValueError`` naming what does not fit."""
     configs = [json.loads((d / "config.json").read_text()) for d in run_dirs]
+    defaults = written_defaults()
     for d, c in zip(run_dirs[1:], configs[1:], strict=True):
         differ = sorted(
             k
             for k in set(c) | set(configs[0])
-            if k not in GROUP_KEYS and c.get(k) != configs[0].get(k)
+            if k not in GROUP_KEYS
+            and c.get(k, defaults.get(k)) != configs[0].get(k, defaults.get(k))
         )
         if differ:
             raise ValueError(f"{d} cannot be merged with {run_dirs[0]}: config differs in {differ}")

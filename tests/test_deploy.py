@@ -169,9 +169,10 @@ def test_the_multi_d_cbf_policy_exports_to_onnx_and_numpy(tmp_path, task):
     )
     r = r0 + e.astype(np.float64) @ R.T
     # Float32 against the float64 optimum: we measured 1 of the quadrotor's 10^4 states beyond
-    # 1e-5 of the range (2.6e-5) and none of the quadruped's; at most 3 of 2500 may be. The objective is never worse than
-    # the optimum's by more than its change over one float32 rounding of the action (its slope
-    # reaches rho |G| = 8e3 on the quadrotor's largest rows; we measured at most 0.14 of that).
+    # 1e-5 of the range (2.6e-5) and none of the quadruped's; at most 3 of 2500 may be. The
+    # objective is never worse than the optimum's by more than its change over one float32
+    # rounding of the action (its slope reaches rho |G| = 8e3 on the quadrotor's largest rows;
+    # we measured at most 0.14 of that).
     off = np.max(np.abs(numpy_action - action), axis=-1) > 1e-5 * span
     assert np.sum(off) <= 3, np.flatnonzero(off)
     np.testing.assert_allclose(numpy_action, action, rtol=0.0, atol=1e-4 * span)

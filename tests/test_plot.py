@@ -197,6 +197,22 @@ def test_seed_groups_that_do_not_fit_are_refused_by_name(tmp_path, capsys, secon
     assert not (tmp_path / "docs" / "quadrotor").exists()
 
 
+def test_a_field_an_older_group_lacks_counts_as_its_default(tmp_path, capsys):
+    """A group written before ``matmul_dtype`` existed merges with float32 groups (the default
+    it trained with), and is refused beside a bfloat16 one, naming the field."""
+    from experiments.publish import main
+
+    write_group(tmp_path / "a", "sac", 0, 2)
+    write_group(tmp_path / "b", "sac", 2, 3)
+    config = tmp_path / "a" / "quadrotor" / "sac" / "config.json"
+    argv = ["--task", "quadrotor", "--to", str(tmp_path / "docs"), "--no-figure"]
+    argv += ["--runs", str(tmp_path / "a"), "--runs", str(tmp_path / "b")]
+    for dtype, code in (("float32", 0), ("bfloat16", 1)):
+        config.write_text(json.dumps(json.loads(config.read_text()) | {"matmul_dtype": dtype}))
+        assert main(argv) == code
+    assert "config differs in ['matmul_dtype']" in capsys.readouterr().err
+
+
 def test_intervention_table_gives_the_safe_controllers_share_over_training(tmp_path):
     from experiments.publish import intervention_kind
 
