@@ -18,6 +18,7 @@ import numpy as np
 from autosafe_jax.storage import write_atomic
 
 TIMINGS_NAME = "timings.json"
+RECORD_KEYS = ("compile_s", "seed_steps_per_chunk", "devices", "chunk_s")
 
 
 def read_sittings(run_dir: Path) -> list[dict]:
@@ -30,6 +31,9 @@ def read_sittings(run_dir: Path) -> list[dict]:
         sittings = json.loads(path.read_text(errors="replace"))["sittings"]
         if not isinstance(sittings, list):
             raise TypeError(f"'sittings' is a {type(sittings).__name__}")
+        for record in sittings:
+            if not set(RECORD_KEYS) <= set(record) or not isinstance(record["chunk_s"], dict):
+                raise TypeError(f"a sitting lacks one of {RECORD_KEYS}: {record}")
     except (ValueError, KeyError, TypeError) as error:
         raise ValueError(f"{path} is not a timings file this code wrote ({error})") from None
     return sittings

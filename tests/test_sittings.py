@@ -37,10 +37,17 @@ def test_two_sittings_with_other_programs_count_by_their_work(tmp_path):
     assert summary["sittings"][0]["seed_steps_per_s"] == pytest.approx(1200 / 5.0)
 
 
-def test_a_damaged_timings_file_is_named_moved_aside_and_the_run_goes_on(tmp_path):
-    (tmp_path / TIMINGS_NAME).write_text('{"sittings": 3}')
+@pytest.mark.parametrize(
+    "damaged", ["{", '{"other": []}', '{"sittings": [{"compile_s": 1.0}]}', '{"sittings": [3]}']
+)
+def test_a_timings_file_that_is_not_ours_is_refused_naming_it(tmp_path, damaged):
+    (tmp_path / TIMINGS_NAME).write_text(damaged)
     with pytest.raises(ValueError, match=f"{TIMINGS_NAME} is not a timings file"):
         read_sittings(tmp_path)
+
+
+def test_a_damaged_timings_file_is_named_moved_aside_and_the_run_goes_on(tmp_path):
+    (tmp_path / TIMINGS_NAME).write_text('{"sittings": 3}')
     said: list[str] = []
     assert begin_sitting(tmp_path, 2.0, 100, 1, said.append) == 0
     assert len(said) == 1 and f"moved to {tmp_path / (TIMINGS_NAME + '.damaged')}" in said[0]
