@@ -1,6 +1,6 @@
 """The benchmark harness: the numpy cart-pole port used by the peers matches the JAX task, the
-pure helpers of ``experiments.bench``, and its sections planned and written with the
-measurements stubbed. The real measurements run in ``make bench-gpu``'s smoke test and, under
+pure helpers of ``experiments.bench``, and its sections planned and written from stand-in
+measurements. The real measurements run in ``make bench-gpu``'s smoke test and, under
 ``make test-slow``, in the profile section's end-to-end test."""
 
 from __future__ import annotations
