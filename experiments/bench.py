@@ -13,8 +13,8 @@ Sections (``--only``): ``flops`` (XLA cost analysis of one SAC update, and the u
 timed in a scan), ``peak`` (matmul throughput at the update's shapes on 1 and 2 devices, and
 a plain chain of six 256x256 layers trained with 1, 3 and 8 runs per device: the big products
 alone), ``profile`` (XLA's per-op profile of one update by kind: ``experiments.profile_update``),
-``headline`` (cart-pole, paper sizes, ``--seeds``), ``scaling`` (seeds x buffer sizes) and
-``tasks`` (compile time and 1-seed throughput of every task at its own buffer size) and
+``headline`` (cart-pole, paper sizes, ``--seeds``), ``scaling`` (seeds x buffer sizes x
+``--scale-dtypes``) and ``tasks`` (compile time and 1-seed throughput of every task at its own buffer size) and
 ``quadruped`` (the quadruped step alone, controller QP + MJX physics, for 1 and ``--seeds``
 environments; the training loop for 1 and ``--seeds`` seeds at the sweep's 10^4-step chunk,
 with its closing evaluation of five 750-step episodes timed apart; and what the paper's
@@ -167,7 +167,8 @@ def train_point(spec: dict[str, Any]) -> dict[str, Any]:
     )
     if spec.get("buffer_size"):
         overrides["buffer_size"] = spec["buffer_size"]
-    overrides.update({k: spec[k] for k in ("eval_episodes", "episode_length") if k in spec})
+    named = ("eval_episodes", "episode_length", "matmul_dtype")
+    overrides.update({k: spec[k] for k in named if k in spec})
     config = paper_config(spec["task"], spec["method"], **overrides)
     parallel = SeedParallel(make_train(config))
     state = jax.block_until_ready(parallel.initial_state())
@@ -758,9 +759,10 @@ def train_rows(
         if "error" in p:
             rows.append([p["task"], p["seeds"], p.get("buffer_size"), "error", *[None] * 6])
             continue
+        dtype = p.get("matmul_dtype", "float32")
         rows.append(
             [
-                p["task"],
+                p["task"] if dtype == "float32" else f"{p['task']} ({dtype})",
                 p["seeds"],
                 p["buffer_size"],
                 p["devices"],
@@ -980,6 +982,12 @@ def add_point_options(parser: argparse.ArgumentParser) -> None:
         "program share the cores at the sizes the panels train",
     )
     parser.add_argument(
+        "--scale-dtypes",
+        default="float32",
+        help="the hidden layers' product dtypes of the scaling table, each measured at every "
+        f"point ({', '.join(MATMUL_DTYPES)}; default float32)",
+    )
+    parser.add_argument(
         "--tasks", default=None, help="tasks for compile time (default: every registered task)"
     )
     parser.add_argument("--method", default="autosafe", help="method trained (default autosafe)")
@@ -1060,13 +1068,29 @@ def apply_quick(args: argparse.Namespace) -> None:
     args.latency_calls = 200
 
 
+def scale_dtypes(args: argparse.Namespace) -> list[str]:
+    """The scaling table's product dtypes, ``--scale-dtypes`` split at commas."""
+    return [d for d in args.scale_dtypes.split(",") if d]
+
+
+def dtype_options(dtype: str) -> dict[str, str]:
+    """A training point's spec entries for ``dtype``: none for float32, the default, so such
+    a point is the one the headline and task sections measure (and is measured once)."""
+    return {} if dtype == "float32" else {"matmul_dtype": dtype}
+
+
 def scaling_setup(args: argparse.Namespace, tasks: list[str]) -> tuple[str, list[int]]:
     """The scaling table's task (``--scale-task``, checked; default cartpole) and buffer sizes
-    (``--scale-buffers``, else the paper sizes of that task or of ``tasks``)."""
+    (``--scale-buffers``, else the paper sizes of that task or of ``tasks``); an unknown
+    ``--scale-dtypes`` entry is refused here too."""
     scale_task = args.scale_task or "cartpole"
     if scale_task not in (known := registered_tasks()):
         valid = ", ".join(known)
         raise SystemExit(f"error: --scale-task {scale_task!r} is not a task; valid: {valid}")
+    bad = sorted(set(scale_dtypes(args)) - set(MATMUL_DTYPES))
+    if bad:
+        valid = ", ".join(MATMUL_DTYPES)
+        raise SystemExit(f"error: --scale-dtypes {','.join(bad)!r} is not a dtype; valid: {valid}")
     if args.scale_buffers:
         return scale_task, parse_ints(args.scale_buffers)
     return scale_task, default_buffers([scale_task] if args.scale_task else tasks)
@@ -1107,7 +1131,12 @@ def run_sections(args: argparse.Namespace) -> dict[str, Any]:
         result["headline"] = [train(s, cartpole_buffer) for s in parse_ints(args.seeds)]
     if "scaling" in sections:
         seeds = parse_ints(args.scale_seeds)
-        result["scaling"] = [train(s, b, scale_task) for b in buffers for s in seeds]
+        result["scaling"] = [
+            train(s, b, scale_task, **dtype_options(d))
+            for d in scale_dtypes(args)
+            for b in buffers
+            for s in seeds
+        ]
     if "tasks" in sections:
         result["tasks"] = [train(1, 1000 if args.quick else None, task) for task in tasks]
     if "quadruped" in sections:

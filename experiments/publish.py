@@ -586,6 +586,29 @@ def precision_kind(root: Path) -> str:
     return table(header + ["layer chain GFLOP/s", "Figure 4 panel at this rate, h"], rows)
 
 
+def layout_kind(root: Path) -> str:
+    """How the runs of one program share the cores (``root/layout-quadrotor.json``, the bench's
+    scaling section with ``--scale-dtypes``): per product dtype and runs per program, the
+    seed-steps/s, the ratio to the fewest runs of that dtype, and the hours of the task's
+    Figure 4 panel (7 methods x 5 seeds at its paper budget) at that rate."""
+    from autosafe_jax.config import paper_config
+
+    points = json.loads((root / "layout-quadrotor.json").read_text())["scaling"]
+    rows, fewest = [], {}
+    for point in sorted(
+        points, key=lambda p: (PRODUCTS.index(p.get("matmul_dtype", "float32")), p["seeds"])
+    ):
+        dtype, rate = point.get("matmul_dtype", "float32"), point["seed_steps_per_s"]
+        fewest.setdefault(dtype, rate)
+        panel = 7 * 5 * paper_config(point["task"]).total_steps
+        rows.append(
+            [point["task"], dtype, str(point["seeds"]), str(point["devices"]), f"{rate:.0f}"]
+            + [f"{rate / fewest[dtype]:.2f}x", f"{panel / rate / 3600:.1f}"]
+        )
+    header = ["task", "products", "runs (one program)", "devices", "seed-steps/s"]
+    return table(header + ["against the fewest runs", "Figure 4 panel at this rate, h"], rows)
+
+
 def within(value: float, values: list[float]) -> str:
     """``yes`` when ``value`` lies in [min, max] of ``values``, else ``no``."""
     return "yes" if min(values) <= value <= max(values) else "no"
@@ -767,6 +790,7 @@ KINDS: dict[str, Callable[[Path], str]] = {
     "peak": peak_kind,
     "tried": tried_kind,
     "precision": precision_kind,
+    "layout": layout_kind,
     "precision-check": precision_check_kind,
     "mismatch": mismatch_kind,
     "safe-controller": safe_controller_kind,

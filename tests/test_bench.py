@@ -220,6 +220,25 @@ def test_the_scaling_table_of_another_task_trains_that_task_at_its_paper_buffer(
         bench.run_sections(args)
 
 
+def test_the_scaling_table_measures_each_product_dtype_at_every_point(monkeypatch):
+    """``--scale-dtypes float32,bfloat16``: every seed count once per dtype, the bfloat16
+    points asking for bfloat16 products and the float32 ones for the default (so they are the
+    points other sections measure); the table marks the bfloat16 rows; a typo is refused."""
+    specs = []
+    monkeypatch.setattr(bench, "measure", lambda spec, devices: specs.append(spec) or {})
+    argv = ["--only", "scaling", "--scale-task", "quadrotor", "--scale-seeds", "2,6"]
+    bench.run_sections(
+        bench.build_parser().parse_args([*argv, "--scale-dtypes", "float32,bfloat16"])
+    )
+    dtypes = [(s["seeds"], s.get("matmul_dtype")) for s in specs]
+    assert dtypes == [(2, None), (6, None), (2, "bfloat16"), (6, "bfloat16")]
+    point = dict(specs[2], buffer_size=10**6, devices=2, compile_s=1.0, steps_per_s_per_seed=1.0)
+    point.update(seed_steps_per_s=2.0, peak_rss_mb=1.0)
+    assert bench.train_rows([point], None, None)[0][:2] == ["quadrotor (bfloat16)", 2]
+    with pytest.raises(SystemExit, match="--scale-dtypes 'bf16' is not a dtype; valid: float32"):
+        bench.run_sections(bench.build_parser().parse_args([*argv, "--scale-dtypes", "bf16"]))
+
+
 def test_the_precision_section_times_both_dtypes_of_one_program_side_by_side(monkeypatch):
     """Each task's program is measured once per matmul dtype with everything else equal; the
     ratio and the loop's GFLOP/s (seed-steps/s x the update's analytic FLOPs) follow."""

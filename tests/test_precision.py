@@ -154,6 +154,32 @@ def test_the_speed_table_shows_both_dtypes_and_their_ratios(tmp_path):
     assert "| quadrotor | bfloat16 / float32 |  | 1.30x |  | 1.60x |  |" in text
 
 
+def test_the_layout_table_compares_runs_per_program_within_each_dtype(tmp_path):
+    """``layout``: rows in float32-then-bfloat16 order, each rate against the fewest runs of
+    its own dtype, and the quadrotor panel's hours at that rate."""
+    from experiments.publish import render
+
+    def point(seeds: int, rate: float, dtype: str | None = None) -> dict:
+        extra = {"matmul_dtype": dtype} if dtype else {}
+        return {
+            "task": "quadrotor",
+            "seeds": seeds,
+            "devices": 2,
+            "seed_steps_per_s": rate,
+            **extra,
+        }
+
+    scaling = [point(2, 400.0, "bfloat16"), point(6, 300.0, "bfloat16"), point(2, 350.0)]
+    (tmp_path / "layout-quadrotor.json").write_text(json.dumps({"scaling": scaling}))
+    lines = render(tmp_path.parent, tmp_path.name, "layout").splitlines()[2:]
+    # 7 methods x 5 seeds x 10^6 steps: 27.8 h at 350 seed-steps/s, 24.3 h at 400.
+    assert lines == [
+        "| quadrotor | float32 | 2 | 2 | 350 | 1.00x | 27.8 |",
+        "| quadrotor | bfloat16 | 2 | 2 | 400 | 1.00x | 24.3 |",
+        "| quadrotor | bfloat16 | 6 | 2 | 300 | 0.75x | 32.4 |",
+    ]
+
+
 def test_the_exports_of_a_bfloat16_run_compute_in_float32():
     """A bfloat16 run's parameters exported: the graph both exports reproduce is its float32
     twin's, and the training-time policy differs from it only at bfloat16's precision."""
