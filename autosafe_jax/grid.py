@@ -111,9 +111,11 @@ class GridParallel(SeedParallel):
         return jnp.concatenate([keys, jnp.repeat(keys[-1:], self.padded - self.runs, 0)])
 
     def initial_state(self) -> TrainState:
-        """Fresh state of every run, laid out across the devices."""
+        """Fresh state of every run, laid out across the devices under the run axis's spec,
+        as a restored checkpoint is (``SeedParallel.initial_state``)."""
         keys = jax.device_put(self.keys(), self.sharding)
-        return self.init(keys, jax.device_put(jnp.asarray(self.member), self.sharding))
+        members = jax.device_put(jnp.asarray(self.member), self.sharding)
+        return jax.device_put(self.init(keys, members), self.sharding)
 
     def abstract_state(self) -> Any:
         """Shapes, dtypes and shardings of the grid's state."""

@@ -134,9 +134,12 @@ class SeedParallel:
         )
 
     def initial_state(self) -> TrainState:
-        """Fresh state for every (padded) seed, laid out across the devices."""
+        """Fresh state for every (padded) seed, laid out across the devices. On one device
+        jit hands the state back with an unsharded spec; it is put under the run axis's spec,
+        which a restored checkpoint has, so a fresh and a resumed run lower to one program and
+        the persistent cache serves both."""
         keys = jax.device_put(seed_keys(self.trainer.config, self.padded), self.sharding)
-        return self.init(keys)
+        return jax.device_put(self.init(keys), self.sharding)
 
     def abstract_state(self) -> Any:
         """Shapes, dtypes and shardings of the state (for restoring a checkpoint)."""

@@ -14,7 +14,8 @@ timed in a scan), ``peak`` (matmul throughput at the update's shapes on 1 and 2 
 a plain chain of six 256x256 layers trained with 1, 3 and 8 runs per device: the big products
 alone), ``profile`` (XLA's per-op profile of one update by kind: ``experiments.profile_update``),
 ``headline`` (cart-pole, paper sizes, ``--seeds``), ``scaling`` (seeds x buffer sizes x
-``--scale-dtypes``) and ``tasks`` (compile time and 1-seed throughput of every task at its own buffer size) and
+``--scale-dtypes``) and ``tasks`` (compile time and 1-seed throughput of every task at its own
+buffer size) and
 ``quadruped`` (the quadruped step alone, controller QP + MJX physics, for 1 and ``--seeds``
 environments; the training loop for 1 and ``--seeds`` seeds at the sweep's 10^4-step chunk,
 with its closing evaluation of five 750-step episodes timed apart; and what the paper's
