@@ -365,6 +365,26 @@ print("HITS", len(hits))
     assert "prefer-no-" not in runs[1].stderr  # XLA's harmless load notes: native_noise
 
 
+def test_a_fresh_state_has_the_layout_a_restored_one_gets():
+    """On one device as on two, alone and in a grid, every leaf of a fresh state carries the
+    sharding a checkpoint is restored under (``abstract_state``), so a resumed run lowers to
+    the same program as a fresh one and loads it from the compile cache (on one device jit
+    hands back an unsharded spec, which made a resumed run compile its chunk again)."""
+    from autosafe_jax.grid import GridParallel
+
+    config = tiny("sac", seeds=2)
+    for devices in (jax.local_devices()[:1], jax.local_devices()[:2]):
+        parallel = SeedParallel(make_train(config), devices=devices)
+        fresh = jax.tree.leaves(parallel.initial_state())
+        restored = jax.tree.leaves(parallel.abstract_state())
+        assert [x.sharding for x in fresh] == [x.sharding for x in restored], len(devices)
+    for devices in (jax.local_devices()[:1], jax.local_devices()[:2]):
+        parallel = GridParallel([config, tiny("autosafe", seeds=2)], devices=devices)
+        fresh = jax.tree.leaves(parallel.initial_state())
+        restored = jax.tree.leaves(parallel.abstract_state())
+        assert [x.sharding for x in fresh] == [x.sharding for x in restored], len(devices)
+
+
 def test_warmup_actions_uniform_or_the_fresh_actors_own():
     """During warm-up the stored actions are uniform in the box, or the fresh actor's samples
     (which concentrate around the box centre), and the choice is validated."""
