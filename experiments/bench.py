@@ -389,17 +389,22 @@ def analytic_update_flops(obs: int, act: int, hidden: tuple[int, ...], batch: in
 
 
 def update_scan(
-    task: str, method: str, reps: int, wrap: Callable | None = None
+    task: str,
+    method: str,
+    reps: int,
+    wrap: Callable | None = None,
+    matmul_dtype: str = "float32",
 ) -> tuple[Any, tuple, Any]:
-    """``reps`` SAC updates of ``task``/``method`` (paper sizes, one seed) on one fixed random
-    batch in one jitted ``lax.scan``: (compiled scan, its arguments, (trainer, batch)).
-    ``wrap`` replaces the update function by ``wrap(update)`` (an alternative to time)."""
+    """``reps`` SAC updates of ``task``/``method`` (paper sizes, one seed, the hidden layers'
+    products in ``matmul_dtype``) on one fixed random batch in one jitted ``lax.scan``:
+    (compiled scan, its arguments, (trainer, batch)). ``wrap`` replaces the update function by
+    ``wrap(update)`` (an alternative to time)."""
     import jax
 
     from autosafe_jax.config import paper_config
     from autosafe_jax.train import make_train
 
-    config = paper_config(task, method, seeds=1, buffer_size=1000)
+    config = paper_config(task, method, seeds=1, buffer_size=1000, matmul_dtype=matmul_dtype)
     trainer = make_train(config)
     state = trainer.init(jax.random.PRNGKey(0))
     batch = jax.tree.map(

@@ -38,6 +38,10 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
+from autosafe_jax.config import MATMUL_DTYPES
+
+TOP_OPS = 30  # enough to reach the thin products, which are many and each small
+
 CATEGORIES = (
     "matmul, hidden layers",
     "matmul, first and last layers",
@@ -205,7 +209,8 @@ def thunk_times(compiled: Any, args: tuple, trace_dir: str) -> dict[str, tuple[f
 def breakdown(
     times: dict[str, tuple[float, int]], module: dict[str, Instruction], reps: int
 ) -> dict[str, Any]:
-    """Milliseconds per update and share of each category, and the costliest instructions."""
+    """Milliseconds per update and share of each category, and the ``TOP_OPS`` costliest
+    instructions."""
     executed = {name: t for name, (t, _) in times.items() if name in module}
     by_category = dict.fromkeys(CATEGORIES, 0.0)
     for name, micros in executed.items():
@@ -213,7 +218,7 @@ def breakdown(
     total = sum(by_category.values())
     if total <= 0.0:
         raise RuntimeError("the profile holds no executed HLO instruction")
-    top = sorted(executed.items(), key=lambda kv: -kv[1])[:12]
+    top = sorted(executed.items(), key=lambda kv: -kv[1])[:TOP_OPS]
     return {
         "ms_per_update": {k: v / 1e3 / reps for k, v in by_category.items()},
         "share": {k: v / total for k, v in by_category.items()},
@@ -239,7 +244,8 @@ def profile_point(spec: dict[str, Any]) -> dict[str, Any]:
     from experiments.bench import update_scan
 
     reps = spec["update_reps"]
-    loop, args, _ = update_scan(spec["task"], spec["method"], reps)
+    dtype = spec.get("matmul_dtype", "float32")
+    loop, args, _ = update_scan(spec["task"], spec["method"], reps, matmul_dtype=dtype)
     jax.block_until_ready(loop(*args))
     start = time.perf_counter()
     jax.block_until_ready(loop(*args))
@@ -436,6 +442,12 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--task", default="cartpole")
     parser.add_argument("--method", default="autosafe")
     parser.add_argument("--reps", type=int, default=200, help="updates profiled (default 200)")
+    parser.add_argument(
+        "--matmul-dtype",
+        default="float32",
+        choices=MATMUL_DTYPES,
+        help="the hidden layers' products (TrainConfig.matmul_dtype; default float32)",
+    )
     parser.add_argument("--json", default=None, help="also write the profile to this file")
     parser.add_argument(
         "--alternatives",
@@ -447,7 +459,7 @@ def main(argv: list[str] | None = None) -> int:
     if args.reps < 1:
         raise SystemExit(f"error: --reps {args.reps}: expected a positive number of updates")
     spec = dict(kind="profile", task=args.task, method=args.method, update_reps=args.reps)
-    point = profile_point(spec)
+    point = profile_point(dict(spec, matmul_dtype=args.matmul_dtype))
     if args.alternatives:
         point["alternatives"] = alternatives_point(dict(spec, kind="alternatives"))
     print(format_profile(point))

@@ -518,6 +518,25 @@ def profile_kind(root: Path) -> str:
     return table([header, "ms per update", "share of op time"], rows)
 
 
+def profile_dtypes_kind(root: Path) -> str:
+    """One update's time by kind with float32 and with bfloat16 products, side by side
+    (``root/profile-quadrotor-<dtype>.json``, written by ``experiments.profile_update --task
+    quadrotor --matmul-dtype <dtype> --json ...``), and the wall time of an update."""
+    from experiments.profile_update import CATEGORIES
+
+    points = [
+        json.loads((root / f"profile-quadrotor-{dtype}.json").read_text()) for dtype in PRODUCTS
+    ]
+    rows = [
+        [name] + [f"{p['ms_per_update'][name]:.3f} ({100 * p['share'][name]:.0f}%)" for p in points]
+        for name in CATEGORIES
+    ]
+    rows.append(["all operations"] + [f"{p['op_ms_per_update']:.3f}" for p in points])
+    rows.append(["wall time of an update"] + [f"{p['wall_ms_per_update']:.3f}" for p in points])
+    header = f"{points[0]['task']}/{points[0]['method']}, one device: what the ops do"
+    return table([header] + [f"{d} products, ms per update (share)" for d in PRODUCTS], rows)
+
+
 def tried_kind(root: Path) -> str:
     """The two cuts of the update tried against the shipped code, timed side by side in the
     ``profile`` section (``root/bench.json``'s ``profile.alternatives``)."""
@@ -789,6 +808,7 @@ KINDS: dict[str, Callable[[Path], str]] = {
     "profile": profile_kind,
     "peak": peak_kind,
     "tried": tried_kind,
+    "profile-dtypes": profile_dtypes_kind,
     "precision": precision_kind,
     "layout": layout_kind,
     "precision-check": precision_check_kind,

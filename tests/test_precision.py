@@ -180,6 +180,30 @@ def test_the_layout_table_compares_runs_per_program_within_each_dtype(tmp_path):
     ]
 
 
+def test_the_profile_table_sets_both_dtypes_side_by_side(tmp_path):
+    """``profile-dtypes``: one row per kind of op with each dtype's ms and share, then the
+    sums and the wall time; a missing dtype's file is an error naming it."""
+    from experiments.profile_update import CATEGORIES
+    from experiments.publish import render
+
+    for dtype, ms in (("float32", 1.0), ("bfloat16", 0.5)):
+        point = {"task": "quadrotor", "method": "autosafe", "wall_ms_per_update": 3 * ms}
+        point["ms_per_update"] = {name: ms for name in CATEGORIES}
+        point["share"] = {name: 1 / len(CATEGORIES) for name in CATEGORIES}
+        point["op_ms_per_update"] = ms * len(CATEGORIES)
+        (tmp_path / f"profile-quadrotor-{dtype}.json").write_text(json.dumps(point))
+    lines = render(tmp_path.parent, tmp_path.name, "profile-dtypes").splitlines()
+    assert lines[0].startswith("| quadrotor/autosafe, one device: what the ops do |")
+    assert lines[2] == f"| {CATEGORIES[0]} | 1.000 (12%) | 0.500 (12%) |"
+    assert lines[-2:] == [
+        "| all operations | 8.000 | 4.000 |",
+        "| wall time of an update | 3.000 | 1.500 |",
+    ]
+    (tmp_path / "profile-quadrotor-bfloat16.json").unlink()
+    with pytest.raises(FileNotFoundError, match="profile-quadrotor-bfloat16.json"):
+        render(tmp_path.parent, tmp_path.name, "profile-dtypes")
+
+
 def test_the_exports_of_a_bfloat16_run_compute_in_float32():
     """A bfloat16 run's parameters exported: the graph both exports reproduce is its float32
     twin's, and the training-time policy differs from it only at bfloat16's precision."""

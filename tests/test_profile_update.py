@@ -96,3 +96,16 @@ def test_the_two_cuts_tried_compute_what_the_shipped_code_does():
     assert jnp.allclose(unrolled, critic.apply(params, obs, action), rtol=1e-6, atol=1e-6)
     tried = prof.optimizer_alternative(params, reps=3)
     assert tried["bit_identical"] and tried["fused_us"] > 0 and tried["optax_us"] > 0
+
+
+def test_the_profile_takes_the_products_dtype_and_refuses_an_unknown_one(monkeypatch, capsys):
+    """``--matmul-dtype bfloat16`` reaches the profiled program's config (the bench worker's
+    spec); a dtype that is not ``TrainConfig``'s is refused by argparse, naming the choices."""
+    seen = []
+    monkeypatch.setattr(prof, "profile_point", lambda spec: seen.append(spec) or {})
+    monkeypatch.setattr(prof, "format_profile", lambda point: "")
+    assert prof.main(["--task", "quadrotor", "--matmul-dtype", "bfloat16"]) == 0
+    assert seen[0]["matmul_dtype"] == "bfloat16" and seen[0]["task"] == "quadrotor"
+    with pytest.raises(SystemExit):
+        prof.main(["--matmul-dtype", "bf16"])
+    assert "invalid choice: 'bf16'" in capsys.readouterr().err
