@@ -1211,30 +1211,43 @@ def reset_section(args: argparse.Namespace) -> dict[str, Any]:
     return measure(spec, args.devices)
 
 
+def alternated(sweeps: dict[str, list[list[str]]]) -> list[tuple[str, list[str]]]:
+    """(mode, program) pairs taking the sweeps' programs in turn (grid, single, grid, ...,
+    then the longer sweep's rest), so that a machine that slows down during the run slows
+    both sweeps alike instead of the one measured last."""
+    queues = [(mode, list(programs)) for mode, programs in sweeps.items()]
+    order: list[tuple[str, list[str]]] = []
+    while any(programs for _, programs in queues):
+        order += [(mode, programs.pop(0)) for mode, programs in queues if programs]
+    return order
+
+
 def grid_section(args: argparse.Namespace) -> dict[str, Any]:
     """Per task, the same sweep (``--grid-methods`` x ``--grid-seeds``) as the grid's programs
-    and one method at a time, side by side in this run; for the quadrotor also the hours its
-    Figure-4 panel takes at the grid's rate."""
+    and one method at a time, side by side in this run, their programs measured in turn
+    (``alternated``); for the quadrotor also the hours its Figure-4 panel takes at the grid's
+    rate."""
     methods = args.grid_methods.split(",")
     out: dict[str, Any] = {}
     for task in args.grid_tasks.split(","):
-        points: dict[str, list[dict[str, Any]]] = {}
-        for mode in ("grid", "single"):
-            points[mode] = []
-            grid = mode == "grid"
-            for program in sweep_programs(task, methods, grid, args.grid_seeds, args.devices):
-                log(f"{mode} program {task}/{'+'.join(program)}")
-                spec = dict(
-                    kind="program",
-                    task=task,
-                    methods=program,
-                    seeds=args.grid_seeds,
-                    chunk_steps=args.chunk_steps,
-                    warm_chunks=args.warm_chunks,
-                    timed_chunks=1 if args.quick else args.timed_chunks,
-                    buffer_size=1000 if args.quick else None,
-                )
-                points[mode].append(measure(spec, args.devices))
+        points: dict[str, list[dict[str, Any]]] = {"grid": [], "single": []}
+        sweeps = {
+            mode: sweep_programs(task, methods, mode == "grid", args.grid_seeds, args.devices)
+            for mode in points
+        }
+        for mode, program in alternated(sweeps):
+            log(f"{mode} program {task}/{'+'.join(program)}")
+            spec = dict(
+                kind="program",
+                task=task,
+                methods=program,
+                seeds=args.grid_seeds,
+                chunk_steps=args.chunk_steps,
+                warm_chunks=args.warm_chunks,
+                timed_chunks=1 if args.quick else args.timed_chunks,
+                buffer_size=1000 if args.quick else None,
+            )
+            points[mode].append(measure(spec, args.devices))
         out[task] = grid_comparison(points)
         if task == "quadrotor" and out[task]["grid_seed_steps_per_s"]:
             rate = out[task]["grid_seed_steps_per_s"]

@@ -605,6 +605,25 @@ def precision_kind(root: Path) -> str:
     return table(header + ["layer chain GFLOP/s", "Figure 4 panel at this rate, h"], rows)
 
 
+def grid_kind(path: Path) -> str:
+    """The grid against one method at a time (``make bench``'s ``grid`` section of the JSON
+    file ``path``): per task, each program of both sweeps with its runs (padded on the
+    devices) and seed-steps/s, then each whole sweep's rate and the grid's ratio to it."""
+    section = json.loads(path.read_text())["grid"]
+    rows = []
+    for task, numbers in section.items():
+        for mode, how in (("grid", "grid"), ("single", "one method at a time")):
+            for point in numbers["programs"][mode]:
+                names = " + ".join(LABELS.get(m, m) for m in point["methods"])
+                runs = f"{point['runs']} ({point['padded_runs']})"
+                rows.append([task, how, names, runs, f"{point['seed_steps_per_s']:.0f}"])
+        for mode, how in (("grid", "grid"), ("single", "one method at a time")):
+            rate = numbers[f"{mode}_seed_steps_per_s"]
+            rows.append([task, how, "**whole sweep**", "", f"**{rate:.0f}**"])
+        rows.append([task, "grid / one at a time", "", "", f"**{numbers['grid_speedup']:.2f}x**"])
+    return table(["task", "sweep", "program", "runs (padded)", "seed-steps/s"], rows)
+
+
 def layout_kind(root: Path) -> str:
     """How the runs of one program share the cores (``root/layout-quadrotor.json``, the bench's
     scaling section with ``--scale-dtypes``): per product dtype and runs per program, the
@@ -811,6 +830,7 @@ KINDS: dict[str, Callable[[Path], str]] = {
     "profile-dtypes": profile_dtypes_kind,
     "precision": precision_kind,
     "layout": layout_kind,
+    "grid": grid_kind,
     "precision-check": precision_check_kind,
     "mismatch": mismatch_kind,
     "safe-controller": safe_controller_kind,

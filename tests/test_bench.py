@@ -173,6 +173,46 @@ def test_grid_programs_and_the_sweep_rate_both_ways():
     assert failed["grid_speedup"] is None
 
 
+def test_the_two_sweeps_programs_are_measured_in_turn():
+    """grid, single, grid, single, ..., then the longer sweep's rest: a machine slowing down
+    midway (it did, by a quarter, in a run that measured all grid programs first) then weighs
+    on both sweeps alike."""
+    sweeps = {"grid": [["a", "b"], ["c"]], "single": [["a"], ["b"], ["c"]]}
+    assert bench.alternated(sweeps) == [
+        ("grid", ["a", "b"]),
+        ("single", ["a"]),
+        ("grid", ["c"]),
+        ("single", ["b"]),
+        ("single", ["c"]),
+    ]
+    assert sweeps["single"] == [["a"], ["b"], ["c"]]  # the caller's lists are left alone
+
+
+def test_the_grid_table_lists_both_sweeps_programs_and_their_ratio(tmp_path):
+    """publish's ``grid`` kind, on a bench file named as its source: every program of both
+    sweeps with its runs (padded) and rate, then the two whole-sweep rates and the ratio."""
+    from experiments.publish import render
+
+    def point(methods, runs, padded, seconds):
+        rate = runs * 1000 / seconds
+        timing = dict(chunk_s=[seconds], compile_s=1.0, seed_steps_per_s=rate)
+        return dict(methods=methods, runs=runs, padded_runs=padded, chunk_steps=1000, **timing)
+
+    grid = [point(["autosafe", "sac"], 10, 10, 25.0)]
+    single = [point(["autosafe"], 5, 6, 20.0), point(["sac"], 5, 6, 20.0)]
+    numbers = bench.grid_comparison({"grid": grid, "single": single})
+    (tmp_path / "bench.json").write_text(json.dumps({"grid": {"cartpole": numbers}}))
+    lines = render(tmp_path.parent, f"{tmp_path.name}/bench.json", "grid").splitlines()[2:]
+    assert lines == [
+        "| cartpole | grid | AutoSafe + SAC | 10 (10) | 400 |",
+        "| cartpole | one method at a time | AutoSafe | 5 (6) | 250 |",
+        "| cartpole | one method at a time | SAC | 5 (6) | 250 |",
+        "| cartpole | grid | **whole sweep** |  | **400** |",
+        "| cartpole | one method at a time | **whole sweep** |  | **250** |",
+        "| cartpole | grid / one at a time |  |  | **1.60x** |",
+    ]
+
+
 def test_quick_grid_section_writes_the_issue_keys_and_keeps_other_sections(
     tmp_path, monkeypatch, capsys
 ):
