@@ -384,9 +384,12 @@ def intervention_kind(root: Path) -> str:
             continue
         n = len(share)
         picks = [0, n // 4, n // 2, 3 * n // 4, n - 1]
-        at = at or " / ".join(steps_text(int(curves["step"][0, i])) for i in picks)
+        here = " / ".join(steps_text(int(curves["step"][0, i])) for i in picks)
+        at = at or here
         lams = f"{lam[0]:.2f} / {lam[-1]:.2f}" if np.nanmax(lam) > 0 else "—"
         shares = " / ".join(f"{100 * share[i]:.1f} %" for i in picks)
+        if here != at:  # a run of another length (an unfinished one): its own chunks
+            shares += f" (chunks ending at {here} steps)"
         rows.append([label(d, summarise(d)), shares, lams])
     if not rows:
         raise ValueError(f"no method under {root} records a safe controller in charge")

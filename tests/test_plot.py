@@ -216,15 +216,18 @@ def test_a_field_an_older_group_lacks_counts_as_its_default(tmp_path, capsys):
 def test_intervention_table_gives_the_safe_controllers_share_over_training(tmp_path):
     from experiments.publish import intervention_kind
 
+    """A share per method at five points of training; a run of another length (Simplex's 4
+    chunks, as an unfinished group has) names its own chunks' steps beside its shares."""
     root = tmp_path / "cartpole"
-    for method, share, lam in (("autosafe", 0.5, 0.4), ("simplex", 0.2, 0.0), ("sac", 0.0, 0.0)):
+    runs = (("autosafe", 0.5, 0.4, 8), ("simplex", 0.2, 0.0, 4), ("sac", 0.0, 0.0, 8))
+    for method, share, lam, chunks in runs:
         run = root / method
         run.mkdir(parents=True)
         rows = [
             {"chunk": c, "seed": s, "seed_index": s, "step": 1000 * (c + 1)}
             | {"eval_return": 1.0, "train_violations": 0, "T_mean": 1.0}
             | {"intervention_rate": share / (c + 1) * (s + 1), "lam_mean": lam / (c + 1)}
-            for c in range(8)
+            for c in range(chunks)
             for s in range(2)
         ]
         (run / "metrics.jsonl").write_text("".join(json.dumps(r) + "\n" for r in rows))
@@ -233,7 +236,8 @@ def test_intervention_table_gives_the_safe_controllers_share_over_training(tmp_p
     assert "1e3 / 3e3 / 5e3 / 7e3 / 8e3 steps" in table  # chunks 0, 2, 4, 6 and 7 of 8
     # AutoSafe's share 0.5 / (c + 1) x (1 + 2) / 2 per seed mean: 75 % at chunk 0, 25 % at chunk 2
     assert "| AutoSafe | 75.0 % / 25.0 % / 15.0 % / 10.7 % / 9.4 % | 0.40 / 0.05 |" in table
-    assert "| Simplex | 30.0 % / 10.0 % / 6.0 % / 4.3 % / 3.8 % | — |" in table
+    own = "(chunks ending at 1e3 / 2e3 / 3e3 / 4e3 / 4e3 steps)"
+    assert f"| Simplex | 30.0 % / 15.0 % / 10.0 % / 7.5 % / 7.5 % {own} | — |" in table
     assert "SAC" not in table  # its safe controller never took charge
     (root / "autosafe" / "metrics.jsonl").unlink()
     (root / "simplex" / "metrics.jsonl").unlink()
