@@ -61,3 +61,15 @@ def cpu_matrix_flags() -> list[str]:
     """This CPU's ``matrix_flags`` (empty where ``/proc/cpuinfo`` does not exist)."""
     cpuinfo = Path("/proc/cpuinfo")
     return matrix_flags(cpuinfo.read_text()) if cpuinfo.exists() else []
+
+
+# The flags of a CPU that multiplies bfloat16 operands natively. Without one, bfloat16
+# products are slower than float32 ones (docs/performance.md, "bfloat16 products").
+BFLOAT16_FLAGS = ("avx512_bf16", "amx_bf16")
+
+
+def fast_bfloat16(flags: list[str] | None = None) -> bool:
+    """Whether a CPU with the matrix ``flags`` (default: this CPU's ``cpu_matrix_flags``) has
+    one of ``BFLOAT16_FLAGS``, i.e. whether ``matmul_dtype`` bfloat16 can speed training up."""
+    flags = cpu_matrix_flags() if flags is None else flags
+    return any(flag in flags for flag in BFLOAT16_FLAGS)

@@ -8,13 +8,13 @@
 
 A group is one ``experiments.sweep`` (``--seeds N --seed FIRST``, its own output root
 ``<out>/seed<FIRST>``), so it resumes from its checkpoints when started again, and the same
-command on the same device count repeats its numbers. Each finished group's small files are
-copied at once to ``--kept`` (default ``docs/results/units``: ``seed<FIRST>/<task>/<run>/``),
-which is committed and so outlives the machine; a group found finished there is not trained
-again even when ``--out`` is new. ``--keep-only`` copies every started group (an unfinished one
-with the curve it has reached) without training. When every group of a run is kept, the line
-of ``--list`` names the ``experiments.publish`` command that merges them into
-``docs/results/<task>/`` (getting-started.md, "A sweep in seed groups").
+command on the same device count and the same kind of CPU repeats its numbers. Each finished
+group's small files are copied at once to ``--kept`` (default ``docs/results/units``:
+``seed<FIRST>/<task>/<run>/``), which is committed and so outlives the machine; a group
+found finished there is not trained again even when ``--out`` is new. ``--keep-only`` copies
+every started group (an unfinished one with the curve it has reached) without training. When
+every group of a run is kept, the line of ``--list`` names the ``experiments.publish`` command
+that merges them into ``docs/results/<task>/`` (getting-started.md, "A sweep in seed groups").
 
 ``PLAN`` holds the quadrotor's and the quadruped's Figure 4 methods (issue 14, in its order) in
 groups of at most two runs, one per core, each followed by one of issue 18's shorter runs
@@ -29,11 +29,15 @@ would leave a core computing a padding copy. The pair's numbers are each run's o
 run alone repeats them.
 
 The quadrotor's and the quadruped's Figure 4 methods that had not started when the learning
-check of bfloat16 products passed (docs/performance.md, "bfloat16 products") train with them
-(``BFLOAT16``), so do the quadrotor's CBF runs and the quadruped's no-warm-up runs; the
-quadrotor's AutoSafe and SAC had started and keep float32 for all five seeds
+check of bfloat16 products passed (docs/performance.md, "bfloat16 products") may train with them
+(``BFLOAT16`` in ``PLAN``), so may the quadrotor's CBF runs and the quadruped's no-warm-up runs;
+the quadrotor's AutoSafe and SAC had started and keep float32 for all five seeds
 (``FLOAT32_STARTED``), and the cart-pole and glucose ablations keep float32, the precision of the
-Figure 4 runs they are compared with.
+Figure 4 runs they are compared with. bfloat16 is faster only on a CPU that multiplies it
+natively (AVX512-BF16 or AMX), and slower than float32 elsewhere, so ``for_this_machine``
+settles each such group when the command starts: a method whose runs have started keeps their
+precision (its five seeds are merged, and a run resumes only in its own precision); one that
+has not trains in bfloat16 on such a CPU and in float32 on another.
 """
 
 from __future__ import annotations
@@ -182,6 +186,70 @@ def build_plan() -> list[Group]:
 
 
 PLAN = build_plan()
+
+
+def recorded_products(run_dir: Path) -> str:
+    """The ``matmul_dtype`` in ``run_dir/config.json`` (float32 where it has none: older runs)."""
+    import json
+
+    return json.loads((run_dir / "config.json").read_text()).get("matmul_dtype", "float32")
+
+
+def linked_methods(plan: list[Group], group: Group) -> set[str]:
+    """``group``'s methods and every method that shares a group of ``plan`` (same task, ``env``
+    and variant) with one of them, and so on: the methods that must share one precision."""
+    same = [g for g in plan if (g.task, g.env, g.variant) == (group.task, group.env, group.variant)]
+    methods, grown = set(group.methods), True
+    while grown:
+        grown = False
+        for other in same:
+            if methods & set(other.methods) and not set(other.methods) <= methods:
+                methods, grown = methods | set(other.methods), True
+    return methods
+
+
+def started_products(plan: list[Group], group: Group, out: Path, kept: Path) -> set[str]:
+    """The precisions already fixed for ``group``: those of the runs of its ``linked_methods``
+    (same task, ``env`` and variant), in any group of ``plan``, that are finished under
+    ``kept`` or started under ``out`` (a kept unfinished run trains again from the start, so it
+    fixes nothing)."""
+    linked, found = linked_methods(plan, group), set()
+    for other in plan:
+        if (other.task, other.env, other.variant) != (group.task, group.env, group.variant):
+            continue
+        for method, name in zip(other.methods, run_names(other), strict=True):
+            if method not in linked:
+                continue
+            for root, states in ((kept, ("finished",)), (out, ("started", "finished"))):
+                run_dir = group_root(root, other) / other.task / name
+                if run_state(run_dir) in states:
+                    found.add(recorded_products(run_dir))
+    return found
+
+
+def for_this_machine(plan: list[Group], out: Path, kept: Path, fast: bool) -> list[Group]:
+    """``plan`` with the precision of each group that may train with bfloat16 products
+    (``BFLOAT16`` among its options) settled: that of its methods' started runs
+    (``started_products``), else bfloat16 where ``fast`` (the CPU multiplies bfloat16 natively:
+    ``host.fast_bfloat16``) and float32 where not. Two started precisions in one group raise a
+    ``ValueError`` naming them."""
+    settled = []
+    for group in plan:
+        if BFLOAT16[1] not in group.options:
+            settled.append(group)
+            continue
+        found = started_products(plan, group, out, kept)
+        if len(found) > 1:
+            raise ValueError(
+                f"{group.label()}: its methods' runs started with different products "
+                f"{sorted(found)}; expected one precision per method"
+            )
+        dtype = found.pop() if found else ("bfloat16" if fast else "float32")
+        if dtype != "bfloat16":
+            i = group.options.index(BFLOAT16[0])
+            group = dataclasses.replace(group, options=group.options[:i] + group.options[i + 2 :])
+        settled.append(group)
+    return settled
 
 
 def group_configs(group: Group) -> list:
@@ -466,15 +534,18 @@ def main(argv: list[str] | None = None) -> int:
         "rate (the end of a sitting); the others wait for a later run",
     )
     args = parser.parse_args(argv)
-    if args.list:
-        print(listing(PLAN, args.out, args.kept))
-        return 0
-    if args.keep_only:
-        keep_started(PLAN, args.out, args.kept)
-        return 0
     if args.within is not None and not args.within > 0:
         parser.error(f"--within {args.within}: expected a positive number of hours")
-    return train(PLAN, args.out, args.kept, None if args.within is None else args.within * 3600)
+    from autosafe_jax.host import fast_bfloat16
+
+    plan = for_this_machine(PLAN, args.out, args.kept, fast_bfloat16())
+    if args.list:
+        print(listing(plan, args.out, args.kept))
+        return 0
+    if args.keep_only:
+        keep_started(plan, args.out, args.kept)
+        return 0
+    return train(plan, args.out, args.kept, None if args.within is None else args.within * 3600)
 
 
 if __name__ == "__main__":

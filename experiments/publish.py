@@ -581,13 +581,14 @@ PRODUCTS = MATMUL_DTYPES  # float32, then bfloat16: the tables' order
 
 
 def precision_kind(root: Path) -> str:
-    """``make bench-precision``'s rows (``root/precision.json``): per task, one program with
-    float32 and with bfloat16 products side by side, the loop's matmul GFLOP/s, the layer
-    chain's in the same dtype, the hours of the task's Figure 4 panel (7 methods x 5 seeds at
-    its paper budget) at that rate, and the ratios."""
+    """``make bench-precision``'s rows (``root/precision.json``, or the JSON file ``root``):
+    per task, one program with float32 and with bfloat16 products side by side, the loop's
+    matmul GFLOP/s, the layer chain's in the same dtype, the hours of the task's Figure 4
+    panel (7 methods x 5 seeds at its paper budget) at that rate, and the ratios."""
     from autosafe_jax.config import paper_config
 
-    section = json.loads((root / "precision.json").read_text())["precision"]
+    path = root if root.suffix == ".json" else root / "precision.json"
+    section = json.loads(path.read_text())["precision"]
     chain = section.get("chain_gflops") or {}
     rows = []
     for task, numbers in section["tasks"].items():

@@ -232,15 +232,24 @@ def test_within_trains_only_the_groups_that_finish_in_time_and_says_why_not(
     assert "--within 0.0: expected a positive number of hours" in capsys.readouterr().err
 
 
-def test_each_run_keeps_one_precision_and_the_started_float32_runs_stay_float32():
-    """Every group of a (task, run) trains with the same products; the quadrotor's AutoSafe
-    and SAC (begun in float32), the cart-pole and glucose ablations stay float32; the other
-    quadrotor and quadruped runs, the no-warm-up variant included, train in bfloat16."""
+def products_by_run(plan: list[Group]) -> dict[tuple[str, str, str], set[str]]:
+    """The ``matmul_dtype`` of each (variant, task, method) over ``plan``'s groups."""
     dtypes: dict[tuple[str, str, str], set[str]] = {}
-    for group in PLAN:
+    for group in plan:
         for config in panels.group_configs(group):
             key = (group.variant, group.task, config.method)
             dtypes.setdefault(key, set()).add(config.matmul_dtype)
+    return dtypes
+
+
+def test_on_a_fast_bfloat16_cpu_the_unstarted_quadrotor_and_quadruped_runs_take_bfloat16(
+    tmp_path,
+):
+    """Every group of a (task, run) trains with the same products; the quadrotor's AutoSafe
+    and SAC (begun in float32), the cart-pole and glucose ablations stay float32; the other
+    quadrotor and quadruped runs, the no-warm-up variant included, train in bfloat16."""
+    plan = panels.for_this_machine(PLAN, tmp_path / "out", tmp_path / "kept", fast=True)
+    dtypes = products_by_run(plan)
     assert all(len(found) == 1 for found in dtypes.values()), dtypes
     for (variant, task, method), (dtype,) in dtypes.items():
         float32 = task in ("cartpole", "glucose") or (task, method) in panels.FLOAT32_STARTED
@@ -251,6 +260,53 @@ def test_each_run_keeps_one_precision_and_the_started_float32_runs_stay_float32(
         "autosafe",
     ) in dtypes
     assert "bfloat16" in panels.NO_WARMUP.label()
+    assert plan == PLAN  # nothing has started: PLAN is the plan of such a CPU
+
+
+def test_elsewhere_unstarted_runs_take_float32_and_started_ones_keep_their_precision(tmp_path):
+    """On a CPU without native bfloat16 the unstarted runs train in float32, but a method with
+    a finished kept run or a run started under ``--out`` keeps that run's precision in all its
+    groups (the seed-4 pair included); a kept unfinished run fixes nothing."""
+    out, kept = tmp_path / "out", tmp_path / "kept"
+    assert products_by_run(panels.for_this_machine(PLAN, out, kept, fast=False)) == {
+        key: {"float32"} for key in products_by_run(PLAN)
+    }
+    simplex, adalam, lyapunov = (
+        next(g for g in PLAN if g.task == "quadrotor" and g.methods == (m,))
+        for m in ("simplex", "adalam", "lyapunov")
+    )
+    for root, group, done in ((kept, simplex, True), (out, adalam, False), (kept, lyapunov, False)):
+        finish(root, group, done=done)
+        (run,) = run_names(group)
+        config = group_root(root, group) / group.task / run / "config.json"
+        config.write_text(json.dumps({"matmul_dtype": "bfloat16"}))
+    dtypes = products_by_run(panels.for_this_machine(PLAN, out, kept, fast=False))
+    assert dtypes[("", "quadrotor", "simplex")] == {"bfloat16"}
+    assert dtypes[("", "quadrotor", "residual")] == {"bfloat16"}  # its seed 4 is Simplex's pair
+    assert dtypes[("", "quadrotor", "adalam")] == {"bfloat16"}
+    assert dtypes[("", "quadrotor", "lyapunov")] == {"float32"}
+    assert dtypes[("", "quadruped", "simplex")] == {"float32"}
+    assert "bfloat16" not in panels.for_this_machine([lyapunov], out, kept, False)[0].label()
+
+
+def test_two_started_precisions_in_one_group_are_refused(tmp_path):
+    out, kept = tmp_path / "out", tmp_path / "kept"
+    pair = next(g for g in PLAN if g.task == "quadrotor" and g.methods == ("simplex", "residual"))
+    finish(out, pair, done=False)
+    for name, dtype in zip(run_names(pair), ("bfloat16", "float32"), strict=True):
+        config = group_root(out, pair) / pair.task / name / "config.json"
+        config.write_text(json.dumps({"matmul_dtype": dtype}))
+    with pytest.raises(ValueError, match=r"different products \['bfloat16', 'float32'\]"):
+        panels.for_this_machine(PLAN, out, kept, fast=True)
+
+
+def test_only_avx512_bf16_or_amx_bf16_make_bfloat16_fast():
+    from autosafe_jax.host import fast_bfloat16
+
+    assert fast_bfloat16(["avx2", "fma", "avx512f", "avx512_bf16"])
+    assert fast_bfloat16(["avx2", "amx_tile", "amx_bf16"])
+    assert not fast_bfloat16(["avx2", "fma", "avx512f", "avx512_vnni"])
+    assert not fast_bfloat16([])
 
 
 def test_every_one_run_group_trains_on_one_device_and_all_but_the_last_have_a_partner():

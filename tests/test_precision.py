@@ -152,6 +152,9 @@ def test_the_speed_table_shows_both_dtypes_and_their_ratios(tmp_path):
     # 7 methods x 5 seeds x 10^6 steps at 390 seed-steps/s: 24.9 h.
     assert "| quadrotor | bfloat16 | 2 | 390 | 109 | 240 | 24.9 |" in text
     assert "| quadrotor | bfloat16 / float32 |  | 1.30x |  | 1.60x |  |" in text
+    # a bench file of another name, named as the source itself
+    (tmp_path / "precision-other.json").write_text(json.dumps({"precision": section}))
+    assert render(tmp_path.parent, f"{tmp_path.name}/precision-other.json", "precision") == text
 
 
 def test_the_layout_table_compares_runs_per_program_within_each_dtype(tmp_path):
