@@ -32,7 +32,8 @@ test: $(STAMP)
 	$(PY) -m pytest tests -n 2 --dist loadfile --durations=30
 
 # The tests marked slow, which make test skips: the quadruped under Brax's trainers and in ONNX,
-# and the end-to-end runs of make bench's sections (tests/conftest.py).
+# the end-to-end runs of make bench's and make bench-gpu's sections and of make deploy-demo,
+# the killed cluster driver, SIGINT's stop, and the scheduled variants' training (tests/conftest.py).
 test-slow: $(STAMP)
 	$(PY) -m pytest tests -n 2 --dist loadfile -m slow
 

@@ -335,6 +335,7 @@ def test_a_killed_worker_is_retried_and_the_run_ends_with_the_uninterrupted_metr
     assert read_metrics(run_dir) == read_metrics(reference[0] / TASK / "sac")
 
 
+@pytest.mark.slow  # two drivers, a kill and Ray's restart pause: about a minute
 def test_a_killed_drivers_rerun_skips_finished_runs_and_resumes_the_others(
     cluster, reference, cache, tmp_path
 ):

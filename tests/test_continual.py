@@ -240,6 +240,7 @@ def test_the_learner_killed_the_actor_acts_on_its_last_weights_and_takes_the_nex
     assert figures["last_version"] == taken()[-1] and figures["violations"] == 0
 
 
+@pytest.mark.slow  # three processes for 20 s of real time; the tests above cover each part
 def test_the_demo_runs_end_to_end_and_writes_its_figures(tmp_path):
     from experiments import deploy_demo
 

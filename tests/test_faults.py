@@ -110,7 +110,8 @@ def _sweep(out: Path | None, methods: str = "sac") -> list[str]:
 
 @pytest.mark.parametrize(
     ("signum", "methods"),
-    [(signal.SIGTERM, "sac"), (signal.SIGINT, "autosafe,sac")],
+    # Both signals take the same handler (autosafe_jax.stop); the second case is a slow test.
+    [(signal.SIGTERM, "autosafe,sac"), pytest.param(signal.SIGINT, "sac", marks=pytest.mark.slow)],
 )
 def test_a_stop_signal_says_where_the_run_stopped_and_keeps_every_finished_chunk(
     tmp_path, signum, methods

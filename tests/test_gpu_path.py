@@ -19,6 +19,7 @@ from pathlib import Path
 
 import jax
 import numpy as np
+import pytest
 
 from experiments import bench_gpu
 
@@ -165,6 +166,7 @@ def run_bench_gpu(tmp_path: Path, *extra: str) -> tuple[dict, str]:
     return json.loads(out.read_text()), done.stdout
 
 
+@pytest.mark.slow  # make bench-gpu end to end on the CPU: run make test-slow before a GPU run
 def test_bench_gpu_smoke_writes_every_figure(tmp_path):
     """The quadrotor alone (the panel's figure); every task goes through the same code."""
     result, stdout = run_bench_gpu(tmp_path, "--tasks", "quadrotor")

@@ -346,7 +346,19 @@ PINNED_SIZES = dict(total_steps=600)
 _KEYS: dict[str, set[str]] = {}
 
 
-@pytest.mark.parametrize("name", method_names())
+# The scheduled variants of AutoSafe and AdaLam (Appendix E's ablations) differ from their
+# method only in the lam schedule; their runs are slow tests (``make test-slow``), so that the
+# suite keeps within its time on two cores.
+SCHEDULED_VARIANTS = ("autosafe-linear", "autosafe-exp", "adalam-exp", "adalam-learned")
+
+
+@pytest.mark.parametrize(
+    "name",
+    [
+        pytest.param(n, marks=pytest.mark.slow) if n in SCHEDULED_VARIANTS else n
+        for n in method_names()
+    ],
+)
 def test_every_method_trains_on_cartpole_without_nan(name):
     trainer = make_train(smoke_config("cartpole", name, **PINNED_SIZES))
     state, metrics = jax.jit(trainer.train_chunk)(trainer.init(jax.random.PRNGKey(0)))
