@@ -246,8 +246,9 @@ def for_this_machine(plan: list[Group], out: Path, kept: Path, fast: bool) -> li
             )
         dtype = found.pop() if found else ("bfloat16" if fast else "float32")
         if dtype != "bfloat16":
-            i = group.options.index(BFLOAT16[0])
-            group = dataclasses.replace(group, options=group.options[:i] + group.options[i + 2 :])
+            options = group.options
+            i = next(i for i in range(len(options)) if options[i : i + 2] == BFLOAT16)
+            group = dataclasses.replace(group, options=options[:i] + options[i + 2 :])
         settled.append(group)
     return settled
 

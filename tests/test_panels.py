@@ -287,6 +287,8 @@ def test_elsewhere_unstarted_runs_take_float32_and_started_ones_keep_their_preci
     assert dtypes[("", "quadrotor", "lyapunov")] == {"float32"}
     assert dtypes[("", "quadruped", "simplex")] == {"float32"}
     assert "bfloat16" not in panels.for_this_machine([lyapunov], out, kept, False)[0].label()
+    (no_warmup,) = panels.for_this_machine([panels.NO_WARMUP], out, kept, fast=False)
+    assert no_warmup.options == ("--warmup-steps", "0", "--steps", "100000")
 
 
 def test_two_started_precisions_in_one_group_are_refused(tmp_path):
