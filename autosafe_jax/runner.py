@@ -23,6 +23,7 @@ import math
 import shutil
 import sys
 import time
+from collections import deque
 from collections.abc import Callable
 from pathlib import Path
 from typing import Any, NamedTuple
@@ -275,10 +276,17 @@ def progress_line(
     )
 
 
+# The in-chunk rate (and its ETA) is taken over this many recent seconds, not since the
+# process started: a pause (SIGSTOP, a test suite beside the run) or a slow stretch then leaves
+# the figure once it is this old, instead of lowering it for the rest of the sitting.
+RATE_WINDOW_S = 300.0
+
+
 class InChunkProgress:
     """Progress lines between evaluations: after the first segment a process runs, then at
-    most every ``every_s`` seconds: steps, seed-steps/s since this process started training,
-    ETA (run and sweep) and the training violations so far."""
+    most every ``every_s`` seconds: steps, seed-steps/s over the last ``window_s`` seconds
+    (since training started, if that is sooner), ETA (run and sweep) at that rate and the
+    training violations so far."""
 
     def __init__(
         self,
@@ -286,20 +294,29 @@ class InChunkProgress:
         log: Callable[[str], None],
         later_seed_steps: int = 0,
         every_s: float = 30.0,
+        window_s: float = RATE_WINDOW_S,
     ) -> None:
         self.config, self.log, self.later, self.every_s = config, log, later_seed_steps, every_s
-        self.started: float | None = None
-        self.first_step = 0
+        self.window_s = window_s
+        self.samples: deque[tuple[float, int]] = deque()
         self.last_report: float | None = None
 
-    def start(self, step: int) -> None:
-        """Training (not compiling) starts now, at env step ``step``."""
-        self.started, self.first_step = time.perf_counter(), step
+    def start(self, step: int, now: float | None = None) -> None:
+        """Training (not compiling) starts at time ``now`` (default: now), at env step ``step``."""
+        self.samples = deque([(time.perf_counter() if now is None else now, step)])
 
-    def rate(self, step: int) -> float:
-        """Seed-steps per second since ``start``."""
-        elapsed = max(time.perf_counter() - (self.started or time.perf_counter()), 1e-9)
-        return self.config.seeds * (step - self.first_step) / elapsed
+    def observe(self, now: float, step: int) -> None:
+        """Env step ``step`` was reached at time ``now``; forget what the window no longer needs
+        (the oldest sample kept is the last one at least ``window_s`` before ``now``)."""
+        self.samples.append((now, step))
+        while len(self.samples) > 2 and self.samples[1][0] <= now - self.window_s:
+            self.samples.popleft()
+
+    def rate(self, step: int, now: float | None = None) -> float:
+        """Seed-steps per second from the window's oldest sample to ``step`` at ``now``."""
+        now = time.perf_counter() if now is None else now
+        then, first = self.samples[0] if self.samples else (now, step)
+        return self.config.seeds * (step - first) / max(now - then, 1e-9)
 
     def __call__(self, state: TrainState) -> None:
         # Read the step first: that waits for the segment to finish. Without the wait, the
@@ -307,17 +324,17 @@ class InChunkProgress:
         # report only at its start.
         step = int(np.asarray(jax.device_get(state.step))[0])
         now = time.perf_counter()
+        self.observe(now, step)
         if self.last_report is not None and now - self.last_report < self.every_s:
             return
         self.last_report = now
-        seeds = self.config.seeds
-        violations = int(np.asarray(jax.device_get(state.violations))[:seeds].sum())
         c = self.config
+        violations = int(np.asarray(jax.device_get(state.violations))[: c.seeds].sum())
+        rate = self.rate(step, now)
         self.log(
             f"[{c.task}/{c.method}] step {step}/{c.total_steps} "
-            f"({100 * step / c.total_steps:.0f}%) | {self.rate(step):.0f} seed-steps/s | "
-            f"{eta_text(c, step, self.rate(step), self.later)} | train violations so far "
-            f"{violations}"
+            f"({100 * step / c.total_steps:.0f}%) | {rate:.0f} seed-steps/s | "
+            f"{eta_text(c, step, rate, self.later)} | train violations so far {violations}"
         )
 
 

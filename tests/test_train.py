@@ -139,6 +139,28 @@ def test_progress_waits_for_each_segment_even_when_it_prints_nothing():
     assert read == [100, 200, 300] and len(lines) == 1 and "step 100/600" in lines[0]
 
 
+def test_in_chunk_rate_forgets_a_pause_once_it_leaves_the_window():
+    """10 env steps/s for 100 s, a 1000-s pause, then 10 steps/s again: since the start the
+    rate would be about half the real one; once the pause is older than the window, it is
+    the real one."""
+    samples = [(t, 10 * t) for t in range(0, 101, 10)]  # running
+    samples += [(t, 1000 + 10 * (t - 1100)) for t in range(1100, 1901, 10)]  # after the pause
+
+    def rate_at(end: int) -> float:
+        progress = InChunkProgress(tiny(seeds=2), lambda _: None, window_s=300.0)
+        progress.start(0, now=0.0)
+        for now, step in samples:
+            if now <= end:
+                progress.observe(float(now), step)
+        step = dict(samples)[end]
+        return progress.rate(step, now=float(end))
+
+    assert rate_at(1900) == pytest.approx(2 * 10.0)
+    # While the window still reaches back past the pause, the pause counts: from the last
+    # sample before it (t = 100 s, step 1000) to t = 1200 s, step 2000.
+    assert rate_at(1200) == pytest.approx(2 * 1000 / 1100)
+
+
 def test_progress_lines_inside_a_chunk_name_steps_rate_eta_and_violations(tmp_path):
     lines: list[str] = []
     config = tiny(total_steps=400, chunk_steps=400, segment_target_steps=100)
