@@ -245,12 +245,17 @@ def for_this_machine(plan: list[Group], out: Path, kept: Path, fast: bool) -> li
                 f"{sorted(found)}; expected one precision per method"
             )
         dtype = found.pop() if found else ("bfloat16" if fast else "float32")
-        if dtype != "bfloat16":
-            options = group.options
-            i = next(i for i in range(len(options)) if options[i : i + 2] == BFLOAT16)
-            group = dataclasses.replace(group, options=options[:i] + options[i + 2 :])
-        settled.append(group)
+        settled.append(group if dtype == "bfloat16" else in_float32(group))
     return settled
+
+
+def in_float32(group: Group) -> Group:
+    """``group`` without its ``BFLOAT16`` option pair (itself if it has none)."""
+    options = group.options
+    at = [i for i in range(len(options)) if options[i : i + 2] == BFLOAT16]
+    if not at:
+        return group
+    return dataclasses.replace(group, options=options[: at[0]] + options[at[0] + 2 :])
 
 
 def group_configs(group: Group) -> list:

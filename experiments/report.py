@@ -802,11 +802,14 @@ def no_warmup_dir(results: Path) -> Path:
 def warmup_check(results: Path, with_warmup: Run | None) -> tuple[Check, list[Missing]]:
     """§6.1's quadruped remark: AutoSafe's training violations with the warm-up (the Figure 4
     run) and without it (``no_warmup_dir``), over the steps the no-warm-up runs trained."""
-    from experiments.panels import NO_WARMUP
+    from experiments.panels import NO_WARMUP, in_float32
 
     run_dir = no_warmup_dir(results)
     without = load_run(run_dir) if (run_dir / "metrics.jsonl").is_file() else None
-    command = "python -m experiments.sweep " + " ".join(NO_WARMUP.argv(Path("runs/panels")))
+    # Its precision depends on the CPU (make panels adds bfloat16 products only where they are
+    # faster), so the command is the float32 one, which runs alike on every CPU.
+    argv = in_float32(NO_WARMUP).argv(Path("runs/panels"))
+    command = "python -m experiments.sweep " + " ".join(argv) + " (or make panels)"
     missing = [] if without else [Missing("the quadruped's AutoSafe without the warm-up", command)]
     if with_warmup is None or without is None:
         absent = "the Figure 4 AutoSafe run" if with_warmup is None else "the no-warm-up runs"

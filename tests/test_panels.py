@@ -260,6 +260,9 @@ def test_on_a_fast_bfloat16_cpu_the_unstarted_quadrotor_and_quadruped_runs_take_
         "autosafe",
     ) in dtypes
     assert "bfloat16" in panels.NO_WARMUP.label()
+    float32 = panels.in_float32(panels.NO_WARMUP)
+    assert "bfloat16" not in float32.label() and "matmul_dtype" not in " ".join(float32.options)
+    assert float32.options and panels.in_float32(float32) == float32
     assert plan == PLAN  # nothing has started: PLAN is the plan of such a CPU
 
 

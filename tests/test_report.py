@@ -279,7 +279,9 @@ def test_the_quadruped_warmup_remark_compares_the_runs_with_and_without_it(tmp_p
     row = 'data-verdict="{}"><td>' + html.escape(WARMUP_CLAIM)
     page = build(results, tmp_path)
     assert row.format("missing") in section(page, "fig4-quadruped")
-    assert "--warmup-steps 0 --steps 100000" in section(page, "missing")
+    missing = section(page, "missing")
+    assert "--warmup-steps 0 --steps 100000" in missing
+    assert "matmul_dtype" not in missing  # the command runs alike on every CPU
 
     without = no_warmup_dir(results)
     assert without == results / "units" / "seed0-no-warmup" / "quadruped" / "autosafe"
