@@ -401,13 +401,37 @@ def intervention_kind(root: Path) -> str:
     return table(header, rows)
 
 
+def trained_on(done: dict) -> str:
+    """Where a run trained, from its ``done.json``: the CPU model and host fingerprint, or for
+    merged seed groups each distinct one with its seeds (``seeds 0-1``); "not recorded" for
+    runs older than the record. Numbers repeat only on the same kind of CPU."""
+
+    def where(record: dict) -> str:
+        if "host" not in record:
+            return "not recorded"
+        return f"{record.get('cpu') or 'unknown CPU'} {record['host']}"
+
+    groups = done.get("groups")
+    if not groups:
+        return where(done)
+    seeds: dict[str, list[str]] = {}
+    for g in groups:
+        last = g["seed"] + g["seeds"] - 1
+        span = str(g["seed"]) if last == g["seed"] else f"{g['seed']}-{last}"
+        seeds.setdefault(where(g), []).append(span)
+    if len(seeds) == 1:
+        return next(iter(seeds))
+    return "; ".join(f"{w} (seeds {', '.join(s)})" for w, s in seeds.items())
+
+
 def timing_kind(root: Path) -> str:
-    """Compile time, speed and wall time of every method's run, from its ``done.json``."""
+    """Compile time, speed, wall time, devices and CPU (``trained_on``) of every method's run,
+    from its ``done.json``."""
     rows = []
     for d in method_dirs(root):
         n = summarise(d)
         if not n["finished"]:
-            rows.append([label(d, n), "—", "—", "—", "—"])
+            rows.append([label(d, n), "—", "—", "—", "—", "—"])
             continue
         done = json.loads((d / "done.json").read_text())
         rows.append(
@@ -417,9 +441,10 @@ def timing_kind(root: Path) -> str:
                 f"{done['seed_steps_per_s']:.0f}",
                 f"{done['mean_chunk_s'] * n['chunks'] / 60:.0f}",
                 str(done["devices"]),
+                trained_on(done),
             ]
         )
-    header = ["method", "compile (s)", "seed-steps/s", "time in chunks (min)", "devices"]
+    header = ["method", "compile (s)", "seed-steps/s", "time in chunks (min)", "devices", "CPU"]
     return table(header, rows)
 
 

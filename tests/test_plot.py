@@ -156,6 +156,31 @@ def test_publish_merges_seed_groups_into_one_run_per_method(tmp_path, capsys):
     assert not (merged / "done.json").exists()
 
 
+def test_the_timing_table_names_the_cpu_of_each_seed_group(tmp_path, capsys):
+    """Merged seed groups that trained on two hosts (one too old to record it) show each host
+    with its seeds; a run on one host shows that host alone."""
+    from experiments.publish import main, timing_kind
+
+    hosts = {0: None, 2: "aaaa11112222", 4: "aaaa11112222"}
+    for first, seeds in ((0, 2), (2, 2), (4, 1)):
+        write_group(tmp_path / f"seed{first}", "autosafe", first, seeds)
+        write_group(tmp_path / f"seed{first}", "sac", first, seeds)
+        for method in ("autosafe", "sac"):
+            path = tmp_path / f"seed{first}" / "quadrotor" / method / "done.json"
+            record = json.loads(path.read_text())
+            host = hosts[first] if method == "autosafe" else "bbbb33334444"
+            if host:
+                path.write_text(json.dumps(record | {"cpu": "AMD EPYC", "host": host}))
+    roots = [a for f in (0, 2, 4) for a in ("--runs", str(tmp_path / f"seed{f}"))]
+    docs = tmp_path / "docs"
+    assert main(["--task", "quadrotor", "--to", str(docs), "--no-figure", *roots]) == 0
+    rows = {line.split(" | ")[0]: line for line in timing_kind(docs / "quadrotor").splitlines()}
+    assert rows["| AutoSafe"].endswith(
+        "| not recorded (seeds 0-1); AMD EPYC aaaa11112222 (seeds 2-3, 4) |"
+    )
+    assert rows["| SAC"].endswith("| AMD EPYC bbbb33334444 |")
+
+
 def test_publish_only_one_run_leaves_the_others_groups_where_they_are(tmp_path, capsys):
     """The quadrotor's AutoSafe has all its groups while SAC has seed 4 only: ``--only
     autosafe`` merges AutoSafe and publishes no one-seed SAC; an unknown run is named."""
