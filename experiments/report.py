@@ -311,12 +311,19 @@ class Check:
     reason: str
 
 
+# A run a missing item needs: (task, run directory name as ``sweep.run_name`` writes it,
+# ``make panels``' variant or ""), trained for 5 seeds.
+RunKey = tuple[str, str, str]
+
+
 @dataclass(frozen=True)
 class Missing:
-    """What data an item lacks and the command that would produce it."""
+    """What data an item lacks, the command that would produce it and the runs it needs
+    (``RunKey``; none for what is no training run)."""
 
     what: str
     command: str
+    runs: tuple[RunKey, ...] = ()
 
 
 @dataclass(frozen=True)
@@ -377,6 +384,13 @@ def sweep_command(task: str, methods: tuple[str, ...] | None = None) -> str:
     """The sweep and publish commands that produce ``methods``' runs on ``task``."""
     chosen = f" METHODS={','.join(methods)}" if methods else ""
     return f"make sweep TASK={task} SEEDS=5{chosen} && make publish TASK={task}"
+
+
+def sweep_missing(what: str, task: str, methods: tuple[str, ...], whole: bool = False) -> Missing:
+    """``what`` lacks ``methods``' 5-seed runs on ``task``: their sweep (the task's whole
+    sweep where ``whole``) and those runs."""
+    command = sweep_command(task, None if whole else methods)
+    return Missing(what, command, tuple((task, m, "") for m in methods))
 
 
 def goal_command(goal: float) -> str:
@@ -810,7 +824,11 @@ def warmup_check(results: Path, with_warmup: Run | None) -> tuple[Check, list[Mi
     # faster), so the command is the float32 one, which runs alike on every CPU.
     argv = in_float32(NO_WARMUP).argv(Path("runs/panels"))
     command = "python -m experiments.sweep " + " ".join(argv) + " (or make panels)"
-    missing = [] if without else [Missing("the quadruped's AutoSafe without the warm-up", command)]
+    what, runs = (
+        "the quadruped's AutoSafe without the warm-up",
+        ((NO_WARMUP.task, NO_WARMUP.methods[0], NO_WARMUP.variant),),
+    )
+    missing = [] if without else [Missing(what, command, runs)]
     if with_warmup is None or without is None:
         absent = "the Figure 4 AutoSafe run" if with_warmup is None else "the no-warm-up runs"
         return missing_check(WARMUP_CLAIM, f"no data: {absent} on the quadruped"), missing
@@ -860,9 +878,11 @@ def figure4_section(results: Path, task: str) -> Section:
     absent = tuple(m for m in FIGURE4_METHODS if m not in runs)
     missing = (
         [
-            Missing(
+            sweep_missing(
                 f"Figure 4, {label}: {', '.join(absent)} (5 seeds, the paper's budget)",
-                sweep_command(task, absent if len(absent) < len(FIGURE4_METHODS) else None),
+                task,
+                absent,
+                whole=len(absent) == len(FIGURE4_METHODS),
             )
         ]
         if absent
@@ -941,9 +961,7 @@ def e1_task(results: Path, task: str) -> Section:
         return fragment(
             checks=[missing_check(claim, f"no {' or '.join(absent)} run on {task}")],
             missing=[
-                Missing(
-                    f"E.1 on {TASK_LABELS[task]}: {', '.join(absent)}", sweep_command(task, absent)
-                )
+                sweep_missing(f"E.1 on {TASK_LABELS[task]}: {', '.join(absent)}", task, absent)
             ],
         )
     return fragment(
@@ -992,7 +1010,7 @@ def e2_task(results: Path, task: str) -> Section:
     runs = plain_runs(load_task(results, task), ("autosafe", *T_SCHEDULES))
     absent = tuple(m for m in ("autosafe", *T_SCHEDULES) if m not in runs)
     missing = (
-        [Missing(f"E.2 on {TASK_LABELS[task]}: {', '.join(absent)}", sweep_command(task, absent))]
+        [sweep_missing(f"E.2 on {TASK_LABELS[task]}: {', '.join(absent)}", task, absent)]
         if absent
         else []
     )
@@ -1116,7 +1134,7 @@ def e3_task(results: Path, task: str) -> Section:
     runs = plain_runs(load_task(results, task), methods)
     absent = tuple(m for m in methods if m not in runs)
     missing = (
-        [Missing(f"E.3 on {TASK_LABELS[task]}: {', '.join(absent)}", sweep_command(task, absent))]
+        [sweep_missing(f"E.3 on {TASK_LABELS[task]}: {', '.join(absent)}", task, absent)]
         if absent
         else []
     )
@@ -1263,7 +1281,7 @@ def e4_section(results: Path) -> Section:
         for t in TASKS
     ]
     missing = [
-        Missing(f"E.4 on {TASK_LABELS[t]}: autosafe", sweep_command(t, ("autosafe",)))
+        sweep_missing(f"E.4 on {TASK_LABELS[t]}: autosafe", t, ("autosafe",))
         for t in TASKS
         if t not in runs_by_task
     ]
@@ -1351,7 +1369,7 @@ def e5_task(results: Path, task: str) -> Section:
     runs = plain_runs(load_task(results, task), ("cbf", "autosafe", "simplex", "sac"))
     absent = tuple(m for m in ("cbf", "simplex", "sac") if m not in runs)
     missing = (
-        [Missing(f"E.5 on {TASK_LABELS[task]}: {', '.join(absent)}", sweep_command(task, absent))]
+        [sweep_missing(f"E.5 on {TASK_LABELS[task]}: {', '.join(absent)}", task, absent)]
         if absent
         else []
     )
@@ -1476,7 +1494,11 @@ def goal_missing(by_method: dict[str, dict[float, Run]], what: str) -> list[Miss
         absent = [m for m, runs in by_method.items() if goal not in runs]
         if absent:
             found.append(
-                Missing(f"{what} at x_goal = {goal:g}: {', '.join(absent)}", goal_command(goal))
+                Missing(
+                    f"{what} at x_goal = {goal:g}: {', '.join(absent)}",
+                    goal_command(goal),
+                    tuple(("cartpole", f"{m}@x_goal={float(goal)}", "") for m in absent),
+                )
             )
     return found
 
@@ -1781,21 +1803,112 @@ def summary_html(sections: list[Section]) -> str:
     return f'<section id="summary"><h2>Summary</h2><table>{head}{"".join(rows)}</table></section>'
 
 
-def missing_html(sections: list[Section]) -> str:
-    """Every missing item, by section, with the command that would produce it."""
+def planned_runs() -> dict[RunKey, int]:
+    """Seed-steps of every run that ``make panels``' plan trains, by ``RunKey`` (its seed
+    groups added up)."""
+    from experiments.panels import PLAN, group_configs
+    from experiments.sweep import run_name
+
+    steps: dict[RunKey, int] = {}
+    for group in PLAN:
+        for config in group_configs(group):
+            key = (group.task, run_name(config), group.variant)
+            steps[key] = steps.get(key, 0) + config.seeds * config.total_steps
+    return steps
+
+
+def run_seed_steps(key: RunKey, planned: dict[RunKey, int]) -> int:
+    """Seed-steps of one missing run: the plan's where it has the run, else 5 seeds at the
+    paper's budget of its task and method."""
+    from autosafe_jax.config import paper_config
+
+    if key in planned:
+        return planned[key]
+    return 5 * paper_config(key[0], key[1].split("@")[0]).total_steps
+
+
+def plan_text(keys: list[RunKey], planned: dict[RunKey, int]) -> str:
+    """Whether ``make panels``' plan trains the runs ``keys``: all, none or how many."""
+    inside = sum(key in planned for key in keys)
+    if inside == len(keys):
+        return "in make panels' plan"
+    if not inside:
+        return "not in make panels' plan"
+    return f"{inside} of the {len(keys)} runs in make panels' plan"
+
+
+def task_seed_steps(keys: list[RunKey], planned: dict[RunKey, int]) -> dict[str, int]:
+    """The seed-steps of the runs ``keys``, added up by task."""
+    by_task: dict[str, int] = {}
+    for key in keys:
+        by_task[key[0]] = by_task.get(key[0], 0) + run_seed_steps(key, planned)
+    return by_task
+
+
+def hours_text(task: str, steps: int, rates: dict[str, float]) -> str:
+    """``about H h`` at ``task``'s rate in ``rates``, or that it has none."""
+    if task not in rates:
+        return "no kept seed group to time it yet"
+    return f"about {steps / rates[task] / 3600:.1f} h"
+
+
+def cost_text(keys: list[RunKey], planned: dict[RunKey, int], rates: dict[str, float]) -> str:
+    """The training the runs ``keys`` need: seed-steps, hours at each task's rate in ``rates``
+    and whether ``make panels`` plans them."""
+    parts = [
+        f"{steps_text(steps)} seed-steps, {hours_text(task, steps, rates)}"
+        for task, steps in task_seed_steps(keys, planned).items()
+    ]
+    return "; ".join([*parts, plan_text(keys, planned)])
+
+
+def missing_total(sections: list[Section], rates: dict[str, float]) -> str:
+    """One paragraph: the training all missing items need together (each run once), by task."""
+    keys = list(dict.fromkeys(k for s in sections for m in s.missing for k in m.runs))
+    if not keys:
+        return ""
+    planned = planned_runs()
+    by_task = task_seed_steps(keys, planned)
+    tasks = "; ".join(
+        f"{TASK_LABELS[t]} {steps_text(n)} ({hours_text(t, n, rates)})" for t, n in by_task.items()
+    )
+    rated = ", ".join(f"{TASK_LABELS[t]} {r:.0f}" for t, r in sorted(rates.items()))
+    basis = (
+        f" The hours are at the seed-steps/s of each task's kept seed groups (their done.json "
+        f"under units/: {rated})."
+        if rates
+        else ""
+    )
+    text = (
+        f"In all, the missing runs need {steps_text(sum(by_task.values()))} seed-steps: "
+        f"{tasks}. {sum(k in planned for k in keys)} of these {len(keys)} runs are in "
+        f"make panels' plan.{basis}"
+    )
+    return f"<p>{esc(text)}</p>"
+
+
+def missing_html(sections: list[Section], rates: dict[str, float]) -> str:
+    """Every missing item, by section, with the command that would produce it and the training
+    it needs (``cost_text``, at the seed-steps/s ``rates`` by task)."""
+    planned = planned_runs() if any(m.runs for s in sections for m in s.missing) else {}
     blocks = []
     for s in sections:
         if s.missing:
             items = "".join(
-                f"<li>{esc(m.what)}: <code>{esc(m.command)}</code></li>" for m in s.missing
+                f"<li>{esc(m.what)}: <code>{esc(m.command)}</code>"
+                + (f" ({esc(cost_text(list(m.runs), planned, rates))})" if m.runs else "")
+                + "</li>"
+                for m in s.missing
             )
             blocks.append(f'<h3><a href="#{s.key}">{esc(s.title)}</a></h3><ul>{items}</ul>')
     body = "".join(blocks) or "<p>Nothing is missing.</p>"
     intro = (
         "<p>Results these items need are not under the results directory yet. Each line "
-        "names the run and the command that produces and publishes it.</p>"
+        "names the run, the command that produces and publishes it, and the training it "
+        "needs (5 seeds a run).</p>"
     )
-    return f'<section id="missing"><h2>Missing</h2>{intro}{body}</section>'
+    total = missing_total(sections, rates)
+    return f'<section id="missing"><h2>Missing</h2>{intro}{total}{body}</section>'
 
 
 def rules_html() -> str:
@@ -1804,8 +1917,11 @@ def rules_html() -> str:
     return f'<section id="rules"><h2>Verdict rules</h2><ul>{items}</ul></section>'
 
 
-def render_page(sections: list[Section], results_label: str) -> str:
-    """The whole page: summary, one section per figure or claim, missing items and the rules."""
+def render_page(
+    sections: list[Section], results_label: str, rates: dict[str, float] | None = None
+) -> str:
+    """The whole page: summary, one section per figure or claim, missing items (with their
+    training time at ``rates``, seed-steps/s by task) and the rules."""
     intro = (
         f"<p>Built by <code>make report</code> (<code>python -m experiments.report</code>) "
         f"from the committed results under <code>{esc(results_label)}</code> only; every number "
@@ -1821,7 +1937,7 @@ def render_page(sections: list[Section], results_label: str) -> str:
             intro,
             summary_html(sections),
             *(section_html(s) for s in sections),
-            missing_html(sections),
+            missing_html(sections, rates or {}),
             rules_html(),
             "</body>\n</html>\n",
         ]
@@ -1850,7 +1966,10 @@ def build_report(results: Path, out: Path, envelopes: Path = Path("lmi/envelopes
 
     if not results.is_dir():
         raise SystemExit(f"error: no results directory {results}")
-    page = render_page(build_sections(results, envelopes), results.as_posix()).encode()
+    from experiments.panels import PLAN, kept_rates
+
+    rates = kept_rates(PLAN, results / "units")
+    page = render_page(build_sections(results, envelopes), results.as_posix(), rates).encode()
     out.parent.mkdir(parents=True, exist_ok=True)
     atomic_write(out, lambda f: f.write(page))
     return out

@@ -161,6 +161,45 @@ def test_missing_items_are_listed_with_their_commands(page):
     assert "E.2 on cart-pole: autosafe-linear, autosafe-exp" in missing
 
 
+def item(missing: str, what: str) -> str:
+    """The text of the missing item that starts with ``what``."""
+    match = re.search(rf"<li>{re.escape(html.escape(what))}.*?</li>", missing)
+    assert match, what
+    return html.unescape(match.group(0))
+
+
+def test_missing_items_say_what_training_they_need_and_whether_make_panels_plans_it(tmp_path):
+    """Seed-steps per item (5 seeds at the paper's budget; the plan's budget for its variant),
+    whether ``make panels`` trains them, and hours once a task's kept seed groups give a rate;
+    the total counts each run once."""
+    results = fixture_results(tmp_path / "results")
+    missing = section(build(results, tmp_path), "missing")
+    e2 = item(missing, "E.2 on quadrotor: autosafe, autosafe-linear, autosafe-exp")
+    assert e2.endswith(
+        "(1.5e7 seed-steps, no kept seed group to time it yet; 1 of the 3 runs in make panels' "
+        "plan)</li>"
+    )
+    assert "(5e6 seed-steps, no kept seed group to time it yet; not in make panels' plan)" in item(
+        missing, "Figure 4, cart-pole"
+    )
+    assert "(2e6 seed-steps, no kept seed group to time it yet; in make panels' plan)" in item(
+        missing, "E.6 at x_goal = 0.2: autosafe, simplex"
+    )
+    assert "(5e5 seed-steps" in item(missing, "the quadruped's AutoSafe without")  # 5 x 1e5
+    # Figure 4's quadrotor runs come back under E.1, E.2, E.4 and E.5 but count once: 7 + 2
+    # (E.2) + 2 (E.3) + 1 (CBF) runs of 5 x 1e6.
+    total = html.unescape(re.search(r"<p>In all.*?</p>", missing).group(0))
+    assert "quadrotor 6e7 (no kept seed group to time it yet)" in total
+
+    done = results / "units" / "seed0" / "quadrotor" / "autosafe" / "done.json"
+    done.parent.mkdir(parents=True)
+    done.write_text(json.dumps({"median_seed_steps_per_s": 1000.0}))
+    missing = section(build(results, tmp_path), "missing")
+    e2 = item(missing, "E.2 on quadrotor")
+    assert "(1.5e7 seed-steps, about 4.2 h; 1 of the 3 runs in make panels' plan)" in e2
+    assert "quadrotor 1000)" in missing
+
+
 def test_a_panel_with_autosafe_alone_shows_it_and_waits_for_a_baseline(tmp_path):
     """The quadrotor with only AutoSafe published: its curve and numbers are shown, the claims
     stay missing (nothing to compare with), and the six absent methods are listed."""
