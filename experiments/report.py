@@ -823,7 +823,7 @@ def warmup_check(results: Path, with_warmup: Run | None) -> tuple[Check, list[Mi
     # Its precision depends on the CPU (make panels adds bfloat16 products only where they are
     # faster), so the command is the float32 one, which runs alike on every CPU.
     argv = in_float32(NO_WARMUP).argv(Path("runs/panels"))
-    command = "python -m experiments.sweep " + " ".join(argv) + " (or make panels)"
+    command = "python -m experiments.sweep " + " ".join(argv)
     what, runs = (
         "the quadruped's AutoSafe without the warm-up",
         ((NO_WARMUP.task, NO_WARMUP.methods[0], NO_WARMUP.variant),),
