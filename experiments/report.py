@@ -39,6 +39,7 @@ import sys
 from dataclasses import dataclass, field
 from itertools import combinations, pairwise
 from pathlib import Path
+from typing import NamedTuple
 
 import numpy as np
 
@@ -1803,17 +1804,19 @@ def summary_html(sections: list[Section]) -> str:
     return f'<section id="summary"><h2>Summary</h2><table>{head}{"".join(rows)}</table></section>'
 
 
-def planned_runs() -> dict[RunKey, int]:
-    """Seed-steps of every run that ``make panels``' plan trains, by ``RunKey`` (its seed
-    groups added up)."""
-    from experiments.panels import PLAN, group_configs
+def planned_runs(kept: Path) -> dict[RunKey, int]:
+    """Seed-steps still to train of every run that ``make panels``' plan trains, by ``RunKey``:
+    its seed groups added up, less those finished and kept under ``kept``."""
+    from experiments.panels import PLAN, group_configs, group_state
     from experiments.sweep import run_name
 
     steps: dict[RunKey, int] = {}
     for group in PLAN:
+        done = group_state(group, kept, kept) == "kept"
         for config in group_configs(group):
             key = (group.task, run_name(config), group.variant)
-            steps[key] = steps.get(key, 0) + config.seeds * config.total_steps
+            left = 0 if done else config.seeds * config.total_steps
+            steps[key] = steps.get(key, 0) + left
     return steps
 
 
@@ -1857,17 +1860,20 @@ def cost_text(keys: list[RunKey], planned: dict[RunKey, int], rates: dict[str, f
     and whether ``make panels`` plans them."""
     parts = [
         f"{steps_text(steps)} seed-steps, {hours_text(task, steps, rates)}"
+        if steps
+        else "all its seed groups are kept under units/: publish merges them"
         for task, steps in task_seed_steps(keys, planned).items()
     ]
     return "; ".join([*parts, plan_text(keys, planned)])
 
 
-def missing_total(sections: list[Section], rates: dict[str, float]) -> str:
+def missing_total(
+    sections: list[Section], planned: dict[RunKey, int], rates: dict[str, float]
+) -> str:
     """One paragraph: the training all missing items need together (each run once), by task."""
     keys = list(dict.fromkeys(k for s in sections for m in s.missing for k in m.runs))
     if not keys:
         return ""
-    planned = planned_runs()
     by_task = task_seed_steps(keys, planned)
     tasks = "; ".join(
         f"{TASK_LABELS[t]} {steps_text(n)} ({hours_text(t, n, rates)})" for t, n in by_task.items()
@@ -1887,10 +1893,19 @@ def missing_total(sections: list[Section], rates: dict[str, float]) -> str:
     return f"<p>{esc(text)}</p>"
 
 
-def missing_html(sections: list[Section], rates: dict[str, float]) -> str:
+class Budget(NamedTuple):
+    """What the missing runs' training is measured against: ``planned``, the seed-steps left of
+    each run ``make panels`` plans (``planned_runs``), and ``rates``, seed-steps/s by task
+    (``panels.kept_rates``)."""
+
+    planned: dict[RunKey, int]
+    rates: dict[str, float]
+
+
+def missing_html(sections: list[Section], budget: Budget) -> str:
     """Every missing item, by section, with the command that would produce it and the training
-    it needs (``cost_text``, at the seed-steps/s ``rates`` by task)."""
-    planned = planned_runs() if any(m.runs for s in sections for m in s.missing) else {}
+    it needs (``cost_text``)."""
+    planned, rates = budget
     blocks = []
     for s in sections:
         if s.missing:
@@ -1907,7 +1922,7 @@ def missing_html(sections: list[Section], rates: dict[str, float]) -> str:
         "names the run, the command that produces and publishes it, and the training it "
         "needs (5 seeds a run).</p>"
     )
-    total = missing_total(sections, rates)
+    total = missing_total(sections, planned, rates)
     return f'<section id="missing"><h2>Missing</h2>{intro}{total}{body}</section>'
 
 
@@ -1917,11 +1932,9 @@ def rules_html() -> str:
     return f'<section id="rules"><h2>Verdict rules</h2><ul>{items}</ul></section>'
 
 
-def render_page(
-    sections: list[Section], results_label: str, rates: dict[str, float] | None = None
-) -> str:
-    """The whole page: summary, one section per figure or claim, missing items (with their
-    training time at ``rates``, seed-steps/s by task) and the rules."""
+def render_page(sections: list[Section], results_label: str, budget: Budget) -> str:
+    """The whole page: summary, one section per figure or claim, missing items (with the
+    training they need, against ``budget``) and the rules."""
     intro = (
         f"<p>Built by <code>make report</code> (<code>python -m experiments.report</code>) "
         f"from the committed results under <code>{esc(results_label)}</code> only; every number "
@@ -1937,7 +1950,7 @@ def render_page(
             intro,
             summary_html(sections),
             *(section_html(s) for s in sections),
-            missing_html(sections, rates or {}),
+            missing_html(sections, budget),
             rules_html(),
             "</body>\n</html>\n",
         ]
@@ -1968,8 +1981,9 @@ def build_report(results: Path, out: Path, envelopes: Path = Path("lmi/envelopes
         raise SystemExit(f"error: no results directory {results}")
     from experiments.panels import PLAN, kept_rates
 
-    rates = kept_rates(PLAN, results / "units")
-    page = render_page(build_sections(results, envelopes), results.as_posix(), rates).encode()
+    kept = results / "units"
+    budget = Budget(planned_runs(kept), kept_rates(PLAN, kept))
+    page = render_page(build_sections(results, envelopes), results.as_posix(), budget).encode()
     out.parent.mkdir(parents=True, exist_ok=True)
     atomic_write(out, lambda f: f.write(page))
     return out

@@ -191,13 +191,21 @@ def test_missing_items_say_what_training_they_need_and_whether_make_panels_plans
     total = html.unescape(re.search(r"<p>In all.*?</p>", missing).group(0))
     assert "quadrotor 6e7 (no kept seed group to time it yet)" in total
 
+    # AutoSafe's seeds 0-1 kept under units/: they time the quadrotor and count as trained.
     done = results / "units" / "seed0" / "quadrotor" / "autosafe" / "done.json"
     done.parent.mkdir(parents=True)
     done.write_text(json.dumps({"median_seed_steps_per_s": 1000.0}))
     missing = section(build(results, tmp_path), "missing")
     e2 = item(missing, "E.2 on quadrotor")
-    assert "(1.5e7 seed-steps, about 4.2 h; 1 of the 3 runs in make panels' plan)" in e2
+    assert "(1.3e7 seed-steps, about 3.6 h; 1 of the 3 runs in make panels' plan)" in e2
     assert "quadrotor 1000)" in missing
+    # All of AutoSafe's groups kept (its seed 4 shares a program with SAC's): nothing to train.
+    for first, method in ((2, "autosafe"), (4, "autosafe"), (4, "sac")):
+        done = results / "units" / f"seed{first}" / "quadrotor" / method / "done.json"
+        done.parent.mkdir(parents=True)
+        done.write_text("{}")
+    e4 = item(section(build(results, tmp_path), "missing"), "E.4 on quadrotor: autosafe")
+    assert "(all its seed groups are kept under units/: publish merges them; in make" in e4
 
 
 def test_a_panel_with_autosafe_alone_shows_it_and_waits_for_a_baseline(tmp_path):
