@@ -1919,8 +1919,9 @@ def missing_html(sections: list[Section], budget: Budget) -> str:
     body = "".join(blocks) or "<p>Nothing is missing.</p>"
     intro = (
         "<p>Results these items need are not under the results directory yet. Each line "
-        "names the run, the command that produces and publishes it, and the training it "
-        "needs (5 seeds a run).</p>"
+        "names the run, the command that produces and publishes it, and the training it still "
+        "needs (5 seeds a run, less the seed groups of make panels already kept under "
+        "units/).</p>"
     )
     total = missing_total(sections, planned, rates)
     return f'<section id="missing"><h2>Missing</h2>{intro}{total}{body}</section>'
