@@ -25,6 +25,7 @@ import sys
 import time
 from collections import deque
 from collections.abc import Callable
+from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 from typing import Any, NamedTuple
 
@@ -177,10 +178,16 @@ class SeedParallel:
         sums = jax.tree.map(
             lambda s: jax.ShapeDtypeStruct(s.shape, s.dtype, sharding=self.sharding), sums
         )
+        # XLA releases the GIL while it compiles, so each piece compiles in a thread as soon as
+        # it is lowered: the next piece's tracing and the pieces' compiles overlap.
+        with ThreadPoolExecutor(3) as pool:
+            segment = pool.submit(self.segment.lower(state, sums).compile)
+            finish = pool.submit(self.finish.lower(state, sums).compile)
+            zero_sums = pool.submit(self.zero_sums.lower(state.step).compile)
         program = SegmentedChunk(
-            zero_sums=self.zero_sums.lower(state.step).compile(),
-            segment=self.segment.lower(state, sums).compile(),
-            finish=self.finish.lower(state, sums).compile(),
+            zero_sums=zero_sums.result(),
+            segment=segment.result(),
+            finish=finish.result(),
             segments=self.trainer.config.chunk_steps // self.trainer.config.segment_steps,
         )
         return program, time.perf_counter() - start

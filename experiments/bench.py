@@ -212,7 +212,8 @@ def train_point(spec: dict[str, Any]) -> dict[str, Any]:
 def program_point(spec: dict[str, Any]) -> dict[str, Any]:
     """Compile and time one program of a sweep: ``spec["methods"]`` (one: the single-method
     ``SeedParallel``; several: their ``GridParallel``) x ``seeds`` at the task's paper sizes,
-    whole jitted chunks of ``chunk_steps`` after ``warm_chunks`` untimed ones."""
+    chunks of ``chunk_steps`` run as the sweep runs them (``SegmentedChunk``) after
+    ``warm_chunks`` untimed ones."""
     import jax
 
     from autosafe_jax.config import paper_config
@@ -234,7 +235,7 @@ def program_point(spec: dict[str, Any]) -> dict[str, Any]:
         parallel = GridParallel(configs)
         runs = parallel.runs
     state = jax.block_until_ready(parallel.initial_state())
-    compiled, compile_s = parallel.compile(state)
+    compiled, compile_s = parallel.compile_segmented(state)  # what the sweep compiles and runs
     name = "+".join(spec["methods"])
     log(f"{spec['task']}/{name}: {runs} runs compiled in {compile_s:.1f} s")
     times = time_chunks(compiled, state, chunks, runs * chunk)

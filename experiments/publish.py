@@ -367,19 +367,29 @@ def curve_kind(root: Path) -> str:
     return table(header, rows)
 
 
+def share_text(shares: np.ndarray) -> str:
+    """``mean %`` of one chunk's per-seed shares (shape (seeds,), in [0, 1]), with the lowest
+    and highest seed's in brackets when they are at least a percentage point apart."""
+    text = f"{100 * shares.mean():.1f} %"
+    if shares.max() - shares.min() >= 0.01:
+        text += f" ({100 * shares.min():.0f}–{100 * shares.max():.0f})"
+    return text
+
+
 def intervention_kind(root: Path) -> str:
     """How much of training the safe controller carried: for each method whose safe
     controller ever took charge, the share of training steps in which it was in charge (the
     sweep's ``intervention_rate``: lam > 0.5 for the blends, the switch for Simplex, a
     correction for the CBF filter) in the first chunk, a quarter, half and three quarters of
-    the way and in the last chunk, and the mean lam of the first and last chunk (means over
-    seeds)."""
+    the way and in the last chunk (the mean over seeds, and the lowest and highest seed's),
+    and the mean lam of the first and last chunk (means over seeds)."""
     from experiments.plot import load_curves
 
     rows, at = [], None
     for d in method_dirs(root):
         curves = load_curves(d)
-        share, lam = curves["intervention_rate"].mean(0), curves["lam_mean"].mean(0)
+        per_seed, lam = curves["intervention_rate"], curves["lam_mean"].mean(0)
+        share = per_seed.mean(0)
         if not np.nanmax(share) > 0:
             continue
         n = len(share)
@@ -387,7 +397,7 @@ def intervention_kind(root: Path) -> str:
         here = " / ".join(steps_text(int(curves["step"][0, i])) for i in picks)
         at = at or here
         lams = f"{lam[0]:.2f} / {lam[-1]:.2f}" if np.nanmax(lam) > 0 else "—"
-        shares = " / ".join(f"{100 * share[i]:.1f} %" for i in picks)
+        shares = " / ".join(share_text(per_seed[:, i]) for i in picks)
         if here != at:  # a run of another length (an unfinished one): its own chunks
             shares += f" (chunks ending at {here} steps)"
         rows.append([label(d, summarise(d)), shares, lams])
@@ -395,7 +405,8 @@ def intervention_kind(root: Path) -> str:
         raise ValueError(f"no method under {root} records a safe controller in charge")
     header = [
         "method",
-        f"training steps with the safe controller in charge, chunks ending at {at} steps",
+        f"training steps with the safe controller in charge (mean over seeds; lowest–highest "
+        f"seed where they differ), chunks ending at {at} steps",
         "mean lam, first / last chunk",
     ]
     return table(header, rows)
@@ -637,20 +648,26 @@ def precision_kind(root: Path) -> str:
 def grid_kind(path: Path) -> str:
     """The grid against one method at a time (``make bench``'s ``grid`` section of the JSON
     file ``path``): per task, each program of both sweeps with its runs (padded on the
-    devices) and seed-steps/s, then each whole sweep's rate and the grid's ratio to it."""
+    devices), compile seconds and seed-steps/s, then each whole sweep's rate and compile
+    seconds (its programs' summed) and the grid's ratio to it."""
     section = json.loads(path.read_text())["grid"]
     rows = []
     for task, numbers in section.items():
-        for mode, how in (("grid", "grid"), ("single", "one method at a time")):
+        modes = (("grid", "grid"), ("single", "one method at a time"))
+        for mode, how in modes:
             for point in numbers["programs"][mode]:
                 names = " + ".join(LABELS.get(m, m) for m in point["methods"])
                 runs = f"{point['runs']} ({point['padded_runs']})"
-                rows.append([task, how, names, runs, f"{point['seed_steps_per_s']:.0f}"])
-        for mode, how in (("grid", "grid"), ("single", "one method at a time")):
+                timing = [f"{point['compile_s']:.1f}", f"{point['seed_steps_per_s']:.0f}"]
+                rows.append([task, how, names, runs, *timing])
+        for mode, how in modes:
             rate = numbers[f"{mode}_seed_steps_per_s"]
-            rows.append([task, how, "**whole sweep**", "", f"**{rate:.0f}**"])
-        rows.append([task, "grid / one at a time", "", "", f"**{numbers['grid_speedup']:.2f}x**"])
-    return table(["task", "sweep", "program", "runs (padded)", "seed-steps/s"], rows)
+            compile_s = sum(point["compile_s"] for point in numbers["programs"][mode])
+            rows.append([task, how, "**whole sweep**", "", f"{compile_s:.1f}", f"**{rate:.0f}**"])
+        ratio = f"**{numbers['grid_speedup']:.2f}x**"
+        rows.append([task, "grid / one at a time", "", "", "", ratio])
+    header = ["task", "sweep", "program", "runs (padded)", "compile (s)", "seed-steps/s"]
+    return table(header, rows)
 
 
 def layout_kind(root: Path) -> str:

@@ -190,7 +190,8 @@ def test_the_two_sweeps_programs_are_measured_in_turn():
 
 def test_the_grid_table_lists_both_sweeps_programs_and_their_ratio(tmp_path):
     """publish's ``grid`` kind, on a bench file named as its source: every program of both
-    sweeps with its runs (padded) and rate, then the two whole-sweep rates and the ratio."""
+    sweeps with its runs (padded), compile time and rate, then the two whole sweeps' rates and
+    compile times (summed over their programs) and the ratio."""
     from experiments.publish import render
 
     def point(methods, runs, padded, seconds):
@@ -204,12 +205,12 @@ def test_the_grid_table_lists_both_sweeps_programs_and_their_ratio(tmp_path):
     (tmp_path / "bench.json").write_text(json.dumps({"grid": {"cartpole": numbers}}))
     lines = render(tmp_path.parent, f"{tmp_path.name}/bench.json", "grid").splitlines()[2:]
     assert lines == [
-        "| cartpole | grid | AutoSafe + SAC | 10 (10) | 400 |",
-        "| cartpole | one method at a time | AutoSafe | 5 (6) | 250 |",
-        "| cartpole | one method at a time | SAC | 5 (6) | 250 |",
-        "| cartpole | grid | **whole sweep** |  | **400** |",
-        "| cartpole | one method at a time | **whole sweep** |  | **250** |",
-        "| cartpole | grid / one at a time |  |  | **1.60x** |",
+        "| cartpole | grid | AutoSafe + SAC | 10 (10) | 1.0 | 400 |",
+        "| cartpole | one method at a time | AutoSafe | 5 (6) | 1.0 | 250 |",
+        "| cartpole | one method at a time | SAC | 5 (6) | 1.0 | 250 |",
+        "| cartpole | grid | **whole sweep** |  | 1.0 | **400** |",
+        "| cartpole | one method at a time | **whole sweep** |  | 2.0 | **250** |",
+        "| cartpole | grid / one at a time |  |  |  | **1.60x** |",
     ]
 
 

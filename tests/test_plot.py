@@ -239,7 +239,7 @@ def test_a_field_an_older_group_lacks_counts_as_its_default(tmp_path, capsys):
 
 
 def test_intervention_table_gives_the_safe_controllers_share_over_training(tmp_path):
-    from experiments.publish import intervention_kind
+    from experiments.publish import intervention_kind, share_text
 
     """A share per method at five points of training; a run of another length (Simplex's 4
     chunks, as an unfinished group has) names its own chunks' steps beside its shares."""
@@ -260,10 +260,14 @@ def test_intervention_table_gives_the_safe_controllers_share_over_training(tmp_p
     table = intervention_kind(root)
     assert "1e3 / 3e3 / 5e3 / 7e3 / 8e3 steps" in table  # chunks 0, 2, 4, 6 and 7 of 8
     # AutoSafe's share 0.5 / (c + 1) x (1 + 2) / 2 per seed mean: 75 % at chunk 0, 25 % at chunk 2
-    assert "| AutoSafe | 75.0 % / 25.0 % / 15.0 % / 10.7 % / 9.4 % | 0.40 / 0.05 |" in table
+    # and the seeds' own: 0.5 / (c + 1) and twice that, 50 and 100 % at chunk 0
+    autosafe = "75.0 % (50–100) / 25.0 % (17–33) / 15.0 % (10–20) / 10.7 % (7–14) / 9.4 % (6–12)"
+    assert f"| AutoSafe | {autosafe} | 0.40 / 0.05 |" in table
     own = "(chunks ending at 1e3 / 2e3 / 3e3 / 4e3 / 4e3 steps)"
-    assert f"| Simplex | 30.0 % / 15.0 % / 10.0 % / 7.5 % / 7.5 % {own} | — |" in table
+    simplex = "30.0 % (20–40) / 15.0 % (10–20) / 10.0 % (7–13) / 7.5 % (5–10) / 7.5 % (5–10)"
+    assert f"| Simplex | {simplex} {own} | — |" in table
     assert "SAC" not in table  # its safe controller never took charge
+    assert share_text(np.array([0.001, 0.004])) == "0.2 %"  # seeds that agree: no range
     (root / "autosafe" / "metrics.jsonl").unlink()
     (root / "simplex" / "metrics.jsonl").unlink()
     with pytest.raises(ValueError, match="no method under .* records a safe controller"):
