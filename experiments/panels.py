@@ -283,11 +283,17 @@ def group_left(group: Group, out: Path, kept: Path) -> int:
     return sum(seed_steps_left(c, root / run_name(c)) for c in group_configs(group))
 
 
-def kept_rates(plan: list[Group], kept: Path) -> dict[str, float]:
+def kept_rates(plan: list[Group], kept: Path, median: bool = True) -> dict[str, float]:
     """Per task, the mean seed-steps/s of the programs of its kept groups of more than one run
-    (their ``done.json``: the rate at the median chunk where it has one, else at the mean
-    chunk); tasks without one are absent."""
+    (their ``done.json``); tasks without one are absent. ``median``: each program's rate at
+    its median chunk, what it trains at with little else running; else over its sittings (all
+    its seed-steps over all its time in chunks: slow chunks beside other work and pauses
+    included). Each falls back to the other where a ``done.json`` lacks it."""
     import json
+
+    fields = ["median_seed_steps_per_s", "seed_steps_per_s"]
+    if not median:
+        fields.reverse()
 
     rates: dict[str, list[float]] = {}
     for group in plan:
@@ -298,7 +304,7 @@ def kept_rates(plan: list[Group], kept: Path) -> dict[str, float]:
             if not done.exists():
                 continue
             record = json.loads(done.read_text())
-            rate = record.get("median_seed_steps_per_s") or record.get("seed_steps_per_s")
+            rate = record.get(fields[0]) or record.get(fields[1])
             if rate:
                 rates.setdefault(group.task, []).append(float(rate))
     return {task: sum(r) / len(r) for task, r in rates.items()}
@@ -309,16 +315,18 @@ def projection(plan: list[Group], out: Path, kept: Path) -> list[str]:
     left: dict[str, int] = {}
     for group in plan:
         left[group.task] = left.get(group.task, 0) + group_left(group, out, kept)
-    rates = kept_rates(plan, kept)
+    rates, sittings = kept_rates(plan, kept), kept_rates(plan, kept, median=False)
     lines = []
     for task, steps in left.items():
         if not steps:
             lines.append(f"{task}: nothing left")
         elif task in rates:
             hours = steps / rates[task] / 3600
+            slower = steps / sittings[task] / 3600
             lines.append(
                 f"{task}: {steps:.3g} seed-steps left, about {hours:.1f} h at "
-                f"{rates[task]:.0f} seed-steps/s (the mean of its kept groups)"
+                f"{rates[task]:.0f} seed-steps/s (the mean of its kept groups' median chunks; "
+                f"{slower:.1f} h at {sittings[task]:.0f}, their sittings' rate)"
             )
         else:
             lines.append(f"{task}: {steps:.3g} seed-steps left (no kept group gives a rate yet)")

@@ -1848,40 +1848,57 @@ def task_seed_steps(keys: list[RunKey], planned: dict[RunKey, int]) -> dict[str,
     return by_task
 
 
-def hours_text(task: str, steps: int, rates: dict[str, float]) -> str:
-    """``about H h`` at ``task``'s rate in ``rates``, or that it has none."""
-    if task not in rates:
+class Budget(NamedTuple):
+    """What the missing runs' training is measured against: ``planned``, the seed-steps left of
+    each run ``make panels`` plans (``planned_runs``), and seed-steps/s by task of the kept
+    groups (``panels.kept_rates``): ``rates`` at their median chunks, ``sitting_rates`` over
+    their sittings."""
+
+    planned: dict[RunKey, int]
+    rates: dict[str, float]
+    sitting_rates: dict[str, float]
+
+
+def hours_text(task: str, steps: int, budget: Budget) -> str:
+    """``about H h`` at ``task``'s rate in ``budget.rates`` (``about H–H' h`` where its
+    sittings' rate gives more), or that it has none."""
+    if task not in budget.rates:
         return "no kept seed group to time it yet"
-    return f"about {steps / rates[task] / 3600:.1f} h"
+    fast, slow = (f"{steps / r[task] / 3600:.1f}" for r in (budget.rates, budget.sitting_rates))
+    return f"about {fast} h" if slow == fast else f"about {fast}–{slow} h"
 
 
-def cost_text(keys: list[RunKey], planned: dict[RunKey, int], rates: dict[str, float]) -> str:
-    """The training the runs ``keys`` need: seed-steps, hours at each task's rate in ``rates``
-    and whether ``make panels`` plans them."""
+def cost_text(keys: list[RunKey], budget: Budget) -> str:
+    """The training the runs ``keys`` need: seed-steps, hours at each task's rates in
+    ``budget`` and whether ``make panels`` plans them."""
     parts = [
-        f"{steps_text(steps)} seed-steps, {hours_text(task, steps, rates)}"
+        f"{steps_text(steps)} seed-steps, {hours_text(task, steps, budget)}"
         if steps
         else "all its seed groups are kept under units/: publish merges them"
-        for task, steps in task_seed_steps(keys, planned).items()
+        for task, steps in task_seed_steps(keys, budget.planned).items()
     ]
-    return "; ".join([*parts, plan_text(keys, planned)])
+    return "; ".join([*parts, plan_text(keys, budget.planned)])
 
 
-def missing_total(
-    sections: list[Section], planned: dict[RunKey, int], rates: dict[str, float]
-) -> str:
+def missing_total(sections: list[Section], budget: Budget) -> str:
     """One paragraph: the training all missing items need together (each run once), by task."""
     keys = list(dict.fromkeys(k for s in sections for m in s.missing for k in m.runs))
     if not keys:
         return ""
+    planned, rates = budget.planned, budget.rates
     by_task = task_seed_steps(keys, planned)
     tasks = "; ".join(
-        f"{TASK_LABELS[t]} {steps_text(n)} ({hours_text(t, n, rates)})" for t, n in by_task.items()
+        f"{TASK_LABELS[t]} {steps_text(n)} ({hours_text(t, n, budget)})" for t, n in by_task.items()
     )
-    rated = ", ".join(f"{TASK_LABELS[t]} {r:.0f}" for t, r in sorted(rates.items()))
+
+    def rated(by_task: dict[str, float]) -> str:
+        return ", ".join(f"{TASK_LABELS[t]} {r:.0f}" for t, r in sorted(by_task.items()))
+
     basis = (
         f" The hours are at the seed-steps/s of each task's kept seed groups (their done.json "
-        f"under units/: {rated})."
+        f"under units/): at their median chunks ({rated(rates)}), what they train at with "
+        f"little else running, to their sittings' rate ({rated(budget.sitting_rates)}), "
+        "pauses and work beside them included."
         if rates
         else ""
     )
@@ -1893,25 +1910,15 @@ def missing_total(
     return f"<p>{esc(text)}</p>"
 
 
-class Budget(NamedTuple):
-    """What the missing runs' training is measured against: ``planned``, the seed-steps left of
-    each run ``make panels`` plans (``planned_runs``), and ``rates``, seed-steps/s by task
-    (``panels.kept_rates``)."""
-
-    planned: dict[RunKey, int]
-    rates: dict[str, float]
-
-
 def missing_html(sections: list[Section], budget: Budget) -> str:
     """Every missing item, by section, with the command that would produce it and the training
     it needs (``cost_text``)."""
-    planned, rates = budget
     blocks = []
     for s in sections:
         if s.missing:
             items = "".join(
                 f"<li>{esc(m.what)}: <code>{esc(m.command)}</code>"
-                + (f" ({esc(cost_text(list(m.runs), planned, rates))})" if m.runs else "")
+                + (f" ({esc(cost_text(list(m.runs), budget))})" if m.runs else "")
                 + "</li>"
                 for m in s.missing
             )
@@ -1923,7 +1930,7 @@ def missing_html(sections: list[Section], budget: Budget) -> str:
         "needs (5 seeds a run, less the seed groups of make panels already kept under "
         "units/).</p>"
     )
-    total = missing_total(sections, planned, rates)
+    total = missing_total(sections, budget)
     return f'<section id="missing"><h2>Missing</h2>{intro}{total}{body}</section>'
 
 
@@ -1983,7 +1990,7 @@ def build_report(results: Path, out: Path, envelopes: Path = Path("lmi/envelopes
     from experiments.panels import PLAN, kept_rates
 
     kept = results / "units"
-    budget = Budget(planned_runs(kept), kept_rates(PLAN, kept))
+    budget = Budget(planned_runs(kept), kept_rates(PLAN, kept), kept_rates(PLAN, kept, False))
     page = render_page(build_sections(results, envelopes), results.as_posix(), budget).encode()
     out.parent.mkdir(parents=True, exist_ok=True)
     atomic_write(out, lambda f: f.write(page))

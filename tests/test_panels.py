@@ -174,10 +174,17 @@ def test_the_listing_projects_the_hours_left_from_the_kept_groups_rate(tmp_path)
     finish(out, GROUPS[1], done=False)  # two runs of one seed at step 10 of 10^6
     left = 2 * (1_000_000 - 10)
     assert panels.group_left(GROUPS[1], out, kept) == left
+    at = f"about {left / 100 / 3600:.1f} h at 100 seed-steps/s"
     assert panels.projection(GROUPS, out, kept) == [
-        f"quadrotor: {left:.3g} seed-steps left, about {left / 100 / 3600:.1f} h at 100 "
-        "seed-steps/s (the mean of its kept groups)"
+        f"quadrotor: {left:.3g} seed-steps left, {at} (the mean of its kept groups' median "
+        f"chunks; {left / 100 / 3600:.1f} h at 100, their sittings' rate)"
     ]
+    done = group_root(kept, GROUPS[0]) / "quadrotor" / "autosafe" / "done.json"
+    done.write_text(json.dumps({"seed_steps_per_s": 80.0, "median_seed_steps_per_s": 100.0}))
+    assert (
+        f"; {left / 80 / 3600:.1f} h at 80, their sittings' rate)"
+        in panels.projection(GROUPS, out, kept)[0]
+    )
 
 
 def test_kept_rate_is_the_median_chunks_rate_where_done_json_gives_one(tmp_path):
@@ -192,6 +199,8 @@ def test_kept_rate_is_the_median_chunks_rate_where_done_json_gives_one(tmp_path)
     done.write_text(json.dumps(median))
     # the first group's run at 160 (its median), the second's two runs at 100 (their mean)
     assert panels.kept_rates(GROUPS, kept) == {"quadrotor": pytest.approx(120.0)}
+    # over the sittings, slow chunks included: all three at 100
+    assert panels.kept_rates(GROUPS, kept, median=False) == {"quadrotor": pytest.approx(100.0)}
 
 
 def test_within_trains_only_the_groups_that_finish_in_time_and_says_why_not(

@@ -199,6 +199,12 @@ def test_missing_items_say_what_training_they_need_and_whether_make_panels_plans
     e2 = item(missing, "E.2 on quadrotor")
     assert "(1.3e7 seed-steps, about 3.6 h; 1 of the 3 runs in make panels' plan)" in e2
     assert "quadrotor 1000)" in missing
+    # Its sittings ran at half that (slow chunks, pauses): the hours become a range.
+    done.write_text(json.dumps({"median_seed_steps_per_s": 1000.0, "seed_steps_per_s": 500.0}))
+    missing = section(build(results, tmp_path), "missing")
+    assert "(1.3e7 seed-steps, about 3.6–7.2 h; 1 of" in item(missing, "E.2 on quadrotor")
+    assert "median chunks (quadrotor 1000)" in missing
+    assert "sittings' rate (quadrotor 500)" in html.unescape(missing)
     # All of AutoSafe's groups kept (its seed 4 shares a program with SAC's): nothing to train.
     for first, method in ((2, "autosafe"), (4, "autosafe"), (4, "sac")):
         done = results / "units" / f"seed{first}" / "quadrotor" / method / "done.json"
