@@ -362,14 +362,15 @@ def keep(group: Group, out: Path, kept: Path) -> None:
     print(f"kept {group_root(kept, group) / group.task}: {', '.join(names)}", flush=True)
 
 
-MARGIN = 1.1  # a group fits the time left if its chunks at the kept rate, plus 10 %, do
+MARGIN = 1.1  # a group fits the time left if its chunks at the kept sittings' rate, plus 10 %, do
 
 
 def group_rate(group: Group, plan: list[Group], kept: Path) -> float | None:
-    """The seed-steps/s ``group`` is expected to train at: its task's rate over ``plan``'s
-    kept groups (``kept_rates``), half that for a group of one run (one of the two cores);
-    None without a rate for its task."""
-    rate = kept_rates(plan, kept).get(group.task)
+    """The seed-steps/s ``group`` is expected to train at in a sitting: its task's rate over
+    the sittings of ``plan``'s kept groups (``kept_rates``, ``median=False``: a sitting has
+    the same pauses and work beside it), half that for a group of one run (one of the two
+    cores); None without a rate for its task."""
+    rate = kept_rates(plan, kept, median=False).get(group.task)
     if rate is None:
         return None
     return rate / 2 if group.runs == 1 else rate
@@ -544,8 +545,9 @@ def main(argv: list[str] | None = None) -> int:
         type=float,
         default=None,
         metavar="HOURS",
-        help="train only the groups that finish within HOURS from now at their task's kept "
-        "rate (the end of a sitting); the others wait for a later run",
+        help="train only the groups that finish within HOURS from now at the rate their "
+        "task's kept groups had over their sittings (the end of a sitting); the others wait "
+        "for a later run",
     )
     args = parser.parse_args(argv)
     if args.within is not None and not args.within > 0:

@@ -206,12 +206,16 @@ def test_kept_rate_is_the_median_chunks_rate_where_done_json_gives_one(tmp_path)
 def test_within_trains_only_the_groups_that_finish_in_time_and_says_why_not(
     tmp_path, monkeypatch, capsys
 ):
-    """At the kept rate (100 seed-steps/s, 10 % margin), a new group of 2 x 10^6 seed-steps
-    needs 6.1 h: with 5 h left it waits, and a later one half trained (3.1 h) is trained; a task
-    without a kept group never fits; a non-positive --within is refused by name."""
+    """At the kept group's sittings' rate (100 seed-steps/s, 10 % margin), a new group of
+    2 x 10^6 seed-steps needs 6.1 h: with 5 h left it waits, and a later one half trained
+    (3.1 h) is trained; a task without a kept group never fits; a non-positive --within is
+    refused by name."""
     out, kept = tmp_path / "out", tmp_path / "kept"
     finish(out, GROUPS[0])
     panels.keep(GROUPS[0], out, kept)  # gives the quadrotor its rate: 100 seed-steps/s
+    # over its sittings; its median chunk ran faster, which --within does not count on
+    done = group_root(kept, GROUPS[0]) / "quadrotor" / "autosafe" / "done.json"
+    done.write_text(json.dumps({"seed_steps_per_s": 100.0, "median_seed_steps_per_s": 200.0}))
     big, half = Group("quadrotor", ("sac",), 2, 0), Group("quadrotor", ("simplex",), 2, 0)
     finish(out, half, done=False)
     rows = [{"chunk": 49, "seed": i, "seed_index": i, "step": 500_000} for i in (0, 1)]
