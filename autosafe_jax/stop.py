@@ -18,10 +18,11 @@ _STATE: dict = {"critical": 0, "deferred": None}
 
 
 class RunInterrupted(Exception):
-    """Training was stopped by a signal; ``signum`` is the signal, the text says where."""
+    """Training was stopped by a signal; ``signum`` is the signal, ``where`` (the text) says
+    where it stopped ("" when the place is unknown)."""
 
     def __init__(self, signum: int, where: str = "") -> None:
-        self.signum = signum
+        self.signum, self.where = signum, where
         name = signal.Signals(signum).name
         super().__init__(where or f"stopped by {name}")
 

@@ -15,6 +15,7 @@ import argparse
 import dataclasses
 import os
 import shlex
+import signal
 import subprocess
 import sys
 import time
@@ -426,32 +427,62 @@ def run_programs(
     left: list[int],
     argv: list[str],
 ) -> int:
-    """Train each program (indices into ``configs``: one method alone, or a grid) in order;
-    0 when all ran, else the exit code of the stop signal (after saying how to resume). Known
-    faults (a second writer, a damaged file, a changed config, a full disk) end the sweep with
-    one line."""
-    from autosafe_jax.grid import run_grid
+    """Check every run (``check_runs``), then train each program (indices into ``configs``:
+    one method alone, or a grid) in order; 0 when all ran, else the exit code of the stop
+    signal (after saying how to resume). Known faults (a second writer, a damaged file, a
+    changed config, a full disk) end the sweep with one line."""
     from autosafe_jax.runlock import RunLockedError
-    from autosafe_jax.runner import ConfigMismatchError, DamagedFileError, run
+    from autosafe_jax.runner import ConfigMismatchError, DamagedFileError
     from autosafe_jax.stop import RunInterrupted, stop_on_signals
     from autosafe_jax.storage import DiskFullError
 
-    with stop_on_signals():
-        for number, members in enumerate(programs):
-            later = sum(left[i] for p in programs[number + 1 :] for i in p)
-            try:
-                if len(members) == 1:
-                    run(configs[members[0]], run_dirs[members[0]], later_seed_steps=later)
-                else:
-                    chosen = [configs[i] for i in members]
-                    run_grid(chosen, [run_dirs[i] for i in members], later_seed_steps=later)
-            except (RunLockedError, DamagedFileError, ConfigMismatchError, DiskFullError) as error:
-                raise SystemExit(f"error: {error}") from None
-            except RunInterrupted as stop:
-                command = shlex.join([sys.executable, "-m", "experiments.sweep", *argv])
-                print(f"{stop}\nresume with the same command: {command}", file=sys.stderr)
-                return stop.exit_code
+    try:
+        with stop_on_signals():
+            check_runs([i for p in programs for i in p], configs, run_dirs)
+            for number, members in enumerate(programs):
+                later = sum(left[i] for p in programs[number + 1 :] for i in p)
+                train_program(members, configs, run_dirs, later)
+    except (RunLockedError, DamagedFileError, ConfigMismatchError, DiskFullError) as error:
+        raise SystemExit(f"error: {error}") from None
+    except RunInterrupted as stop:
+        # A stop outside a chunk (while a program compiles, say) names no place.
+        name = signal.Signals(stop.signum).name
+        where = (
+            stop.where or f"sweep {configs[0].task} stopped by {name}; no finished chunk is lost"
+        )
+        command = shlex.join([sys.executable, "-m", "experiments.sweep", *argv])
+        print(f"{where}\nresume with the same command: {command}", file=sys.stderr)
+        return stop.exit_code
     return 0
+
+
+def check_runs(indices: list[int], configs: list[TrainConfig], run_dirs: list[Path]) -> None:
+    """Before anything compiles or trains, what would stop a run at its turn: another writer
+    holding its directory, a damaged ``config.json`` or one of another configuration (the
+    errors of ``runlock.writer_lock`` and ``runner.check_config``; a new run's config is
+    written), so a sweep refuses at once instead of after training the programs before it."""
+    from autosafe_jax.runlock import writer_lock
+    from autosafe_jax.runner import check_config
+
+    for index in indices:
+        run_dirs[index].mkdir(parents=True, exist_ok=True)
+        with writer_lock(run_dirs[index]):
+            check_config(configs[index], run_dirs[index])
+
+
+def train_program(
+    members: list[int], configs: list[TrainConfig], run_dirs: list[Path], later: int
+) -> None:
+    """Train one program (``members``: indices into ``configs``): ``runner.run`` for one
+    method, ``grid.run_grid`` for several; ``later``: seed-steps of the programs after it."""
+    from autosafe_jax.grid import run_grid
+    from autosafe_jax.runner import run
+
+    if len(members) == 1:
+        run(configs[members[0]], run_dirs[members[0]], later_seed_steps=later)
+    else:
+        chosen, dirs = [configs[i] for i in members], [run_dirs[i] for i in members]
+        run_grid(chosen, dirs, later_seed_steps=later)
 
 
 def announce(

@@ -65,24 +65,17 @@ def test_the_lock_is_released_when_the_block_ends_or_raises(tmp_path):
         pass
 
 
-def test_a_second_sweep_on_the_same_out_exits_with_one_line(tmp_path):
-    run_dir = tmp_path / "glucose" / "sac"
+def test_a_second_sweep_on_the_same_out_exits_with_one_line_before_compiling(tmp_path):
+    """The second of two programs is held by another process: the sweep refuses at once, with
+    one line naming the holder, before it compiles or trains the first (``check_runs``)."""
+    run_dir = tmp_path / "glucose" / "lyapunov"
     run_dir.mkdir(parents=True)
     holder = _holder(run_dir)
     try:
-        args = ["--task", "glucose", "--methods", "sac", "--seeds", "1", "--steps", "200"]
+        args = ["--task", "glucose", "--methods", "sac,lyapunov", "--one-method-at-a-time"]
+        args += ["--seeds", "1", "--steps", "200", "--devices", "1", "--no-plot"]
         done = subprocess.run(
-            [
-                sys.executable,
-                "-m",
-                "experiments.sweep",
-                *args,
-                "--out",
-                str(tmp_path),
-                "--devices",
-                "1",
-                "--no-plot",
-            ],
+            [sys.executable, "-m", "experiments.sweep", *args, "--out", str(tmp_path)],
             cwd=ROOT,
             capture_output=True,
             text=True,
@@ -94,7 +87,8 @@ def test_a_second_sweep_on_the_same_out_exits_with_one_line(tmp_path):
     assert done.returncode == 1
     last = done.stderr.strip().splitlines()[-1]
     assert last.startswith(f"error: {run_dir} is being trained by pid {holder.pid}"), done.stderr
-    assert "Traceback" not in done.stderr
+    assert "Traceback" not in done.stderr and "compil" not in done.stderr
+    assert not (tmp_path / "glucose" / "sac" / "metrics.jsonl").exists()
 
 
 def _sweep(out: Path | None, methods: str = "sac") -> list[str]:

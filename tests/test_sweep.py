@@ -178,3 +178,54 @@ def test_the_compile_cache_is_the_option_else_the_variable_else_under_out(monkey
     assert compile_cache_dir("mine", tmp_path) == Path("mine")
     monkeypatch.setenv(CACHE_VARIABLE, "none")
     assert compile_cache_dir(None, tmp_path) is None
+
+
+def test_a_changed_config_of_a_later_program_is_refused_before_the_first_trains(
+    tmp_path, monkeypatch
+):
+    """``check_runs``: every run's config is checked before any program trains, so a sweep
+    whose third run was started with other settings stops at once, naming it."""
+    import experiments.sweep as sweep
+    from autosafe_jax.config import paper_config
+
+    configs = [paper_config("glucose", m, seeds=1) for m in ("sac", "autosafe", "simplex")]
+    dirs = [tmp_path / c.method for c in configs]
+    dirs[2].mkdir()
+    changed = paper_config("glucose", "simplex", seeds=2).to_dict()
+    (dirs[2] / "config.json").write_text(json.dumps(changed))
+    trained = []
+    monkeypatch.setattr(sweep, "train_program", lambda members, *_: trained.append(members))
+    with pytest.raises(
+        SystemExit, match=r"simplex holds a run with a different config \(seeds: st"
+    ):
+        sweep.run_programs([[0], [1, 2]], configs, dirs, [0, 0, 0], [])
+    assert trained == [] and (dirs[0] / "config.json").exists()
+
+
+def test_a_stop_outside_a_chunk_is_named_with_the_command_that_resumes(monkeypatch, capsys):
+    """A stop that no chunk located (while a program compiles, say) says which sweep stopped
+    and that no finished chunk is lost; a located one is printed as the training loop said."""
+    import experiments.sweep as sweep
+    from autosafe_jax.config import paper_config
+    from autosafe_jax.stop import RunInterrupted
+
+    configs = [paper_config("glucose", "sac", seeds=1)]
+    monkeypatch.setattr(sweep, "check_runs", lambda *_: None)
+    for where, expected in (
+        ("", "sweep glucose stopped by SIGTERM; no finished chunk is lost"),
+        (
+            "[glucose/sac] stopped by SIGTERM inside chunk 3",
+            "[glucose/sac] stopped by SIGTERM inside chunk 3",
+        ),
+    ):
+
+        def stop(*_, where=where):
+            raise RunInterrupted(15, where)
+
+        monkeypatch.setattr(sweep, "train_program", stop)
+        assert (
+            sweep.run_programs([[0]], configs, [Path("unused")], [0], ["--task", "glucose"]) == 143
+        )
+        lines = capsys.readouterr().err.strip().splitlines()
+        assert lines[0] == expected
+        assert lines[1].endswith("-m experiments.sweep --task glucose")
