@@ -670,14 +670,14 @@ def grid_kind(path: Path) -> str:
     return table(header, rows)
 
 
-def layout_kind(root: Path) -> str:
-    """How the runs of one program share the cores (``root/layout-quadrotor.json``, the bench's
-    scaling section with ``--scale-dtypes``): per product dtype and runs per program, the
+def layout_kind(path: Path) -> str:
+    """How the runs of one program share the cores (the JSON file ``path``, the bench's
+    scaling section with ``--scale-task``): per product dtype and runs per program, the
     seed-steps/s, the ratio to the fewest runs of that dtype, and the hours of the task's
     Figure 4 panel (7 methods x 5 seeds at its paper budget) at that rate."""
     from autosafe_jax.config import paper_config
 
-    points = json.loads((root / "layout-quadrotor.json").read_text())["scaling"]
+    points = json.loads(path.read_text())["scaling"]
     rows, fewest = [], {}
     for point in sorted(
         points, key=lambda p: (PRODUCTS.index(p.get("matmul_dtype", "float32")), p["seeds"])
