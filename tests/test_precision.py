@@ -174,7 +174,7 @@ def test_the_layout_table_compares_runs_per_program_within_each_dtype(tmp_path):
 
     scaling = [point(2, 400.0, "bfloat16"), point(6, 300.0, "bfloat16"), point(2, 350.0)]
     (tmp_path / "layout-quadrotor.json").write_text(json.dumps({"scaling": scaling}))
-    lines = render(tmp_path.parent, tmp_path.name, "layout").splitlines()[2:]
+    lines = render(tmp_path, "layout-quadrotor.json", "layout").splitlines()[2:]
     # 7 methods x 5 seeds x 10^6 steps: 27.8 h at 350 seed-steps/s, 24.3 h at 400.
     assert lines == [
         "| quadrotor | float32 | 2 | 2 | 350 | 1.00x | 27.8 |",
