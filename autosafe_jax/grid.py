@@ -2,10 +2,12 @@
 axis, sharded over the devices, so every env step and SAC update of all of them is batched.
 
 The methods share a program through ``methods.stack_methods`` (``lax.switch`` on each run's
-member index); only methods with equal ``methods.grid_key`` can (same network input size,
-cost critic or not, same method-state shapes; CBF never), which ``group_runs`` sorts out,
-in programs of at most ``RUNS_PER_DEVICE`` runs per device (more runs per program were slower
-here).
+member index); only methods with equal ``methods.grid_key`` can (cost critic or not, same
+method-state shapes; CBF never; a member that sees fewer features than another, as Lyapunov
+beside AdaLam's observed lam, is fed zeros in front of its own, and its state is widened in
+the grid and narrowed back in its run directory: ``methods.widen_to``), which
+``group_runs`` sorts out, in programs of at most ``RUNS_PER_DEVICE`` runs per device (more
+runs per program were slower here).
 Each method keeps its own run directory in exactly the single-method layout of
 ``autosafe_jax.runner``: ``config.json``, ``metrics.jsonl``, ``checkpoints/`` (its seeds' states
 only, stored as ``padded_seeds = seeds``) and ``done.json`` (with ``"program"`` naming the
@@ -34,7 +36,7 @@ import numpy as np
 import orbax.checkpoint as ocp
 
 from autosafe_jax.config import TrainConfig
-from autosafe_jax.methods import grid_key, method_of, stack_methods
+from autosafe_jax.methods import grid_key, method_of, narrow_to, stack_methods, widen_to
 from autosafe_jax.runlock import writer_lock
 from autosafe_jax.runner import (
     InChunkProgress,
@@ -84,19 +86,30 @@ class GridParallel(SeedParallel):
         self.configs = list(configs)
         self.stacked = stack_methods(tuple(method_of(c) for c in configs))
         trainer = make_train(base, self.stacked)
+        self.member_trainers = [make_train(c) for c in configs]
         member = [m for m, c in enumerate(configs) for _ in range(c.seeds)]
         runs = len(member)
         super().__init__(trainer, devices, runs=runs)
         pad = self.padded - runs
         self.member = np.asarray(member + [member[-1]] * pad, np.int32)
         self.rows = [np.flatnonzero(self.member[:runs] == m) for m in range(len(configs))]
+        key = jax.ShapeDtypeStruct((2,), jnp.uint32)
+        # One run's state as the grid holds it (method state unwrapped) and as each member
+        # holds it alone: they differ only where a member sees fewer features (``widen_to``).
+        self.wide = unwrapped(jax.eval_shape(trainer.init, key))
+        self.narrow = [jax.eval_shape(t.init, key) for t in self.member_trainers]
 
         def init(key: jax.Array, member: jax.Array) -> TrainState:
-            ts = trainer.init(key)
-            inner = ts.agent.method_state["state"]
-            return ts.replace(
-                agent=ts.agent.replace(method_state={"member": member, "state": inner})
-            )
+            # Each member's agent starts as it does alone (its own input size and method
+            # state), widened; the buffer and env come from the grid's trainer.
+            ts = unwrapped(trainer.init(key))
+            agents = [
+                lambda k, t=t: jax.tree.map(
+                    lambda x, like: widen_to(x, like.shape), t.init(k).agent, ts.agent
+                )
+                for t in self.member_trainers
+            ]
+            return wrapped(ts.replace(agent=jax.lax.switch(member, agents, key)), member)
 
         self.init = jit_once(self.sharded(init), self.devices)
 
@@ -127,22 +140,24 @@ class GridParallel(SeedParallel):
         )
 
     def member_state(self, state: TrainState, m: int) -> TrainState:
-        """Member ``m``'s standalone state (its seeds' rows, its own method state) as arrays
-        on the first device, copied from the devices' shards one member at a time (a grid's
-        replay buffers can be gigabytes; a device-side gather would need a collective)."""
-        device = self.devices[0]
+        """Member ``m``'s standalone state (its seeds' rows, its own method state and input
+        size) as arrays on the first device, copied from the devices' shards one member at a
+        time (a grid's replay buffers can be gigabytes; a device-side gather would need a
+        collective)."""
         rows = self.rows[m]
-        mine = jax.tree.map(lambda x: jax.device_put(host_rows(x, rows), device), state)
-        return mine.replace(agent=mine.agent.replace(method_state=mine.agent.method_state["state"]))
+        mine = unwrapped(jax.tree.map(lambda x: host_rows(x, rows), state))
+        mine = jax.tree.map(lambda x, s: narrow_to(x, (len(rows), *s.shape)), mine, self.narrow[m])
+        return jax.device_put(mine, self.devices[0])
 
     def join(self, states: list[TrainState]) -> TrainState:
         """The grid's state from each member's standalone state (seeds rows first)."""
         grid_rows = []
         for m, (config, ts) in enumerate(zip(self.configs, states, strict=True)):
-            ts = jax.tree.map(lambda x, n=config.seeds: np.asarray(x)[:n], ts)
-            member = np.full((config.seeds,), m, np.int32)
-            ms = {"member": member, "state": ts.agent.method_state}
-            grid_rows.append(ts.replace(agent=ts.agent.replace(method_state=ms)))
+            n = config.seeds
+            ts = jax.tree.map(
+                lambda x, s, n=n: widen_to(np.asarray(x)[:n], (n, *s.shape)), ts, self.wide
+            )
+            grid_rows.append(wrapped(ts, np.full((n,), m, np.int32)))
         joined = jax.tree.map(lambda *xs: np.concatenate(xs), *grid_rows)
         pad = self.padded - self.runs
 
@@ -150,6 +165,17 @@ class GridParallel(SeedParallel):
             return jax.device_put(np.concatenate([x, np.repeat(x[-1:], pad, 0)]), self.sharding)
 
         return jax.tree.map(lay_out, joined)
+
+
+def unwrapped(ts: TrainState) -> TrainState:
+    """``ts`` with a grid's method state ``{"member", "state"}`` replaced by its ``state``."""
+    return ts.replace(agent=ts.agent.replace(method_state=ts.agent.method_state["state"]))
+
+
+def wrapped(ts: TrainState, member: Any) -> TrainState:
+    """``ts`` (a member's own method state) with the grid's ``{"member", "state"}`` around it."""
+    method_state = {"member": member, "state": ts.agent.method_state}
+    return ts.replace(agent=ts.agent.replace(method_state=method_state))
 
 
 def host_rows(x: jax.Array, rows: np.ndarray) -> np.ndarray:
@@ -226,8 +252,8 @@ def restore_members(
 ) -> tuple[TrainState, list[list[dict]]]:
     """The grid's state from each member's checkpoint ``chunk``, and their metric histories."""
     states, histories = [], []
-    for config, manager in zip(parallel.configs, managers, strict=True):
-        alone = SeedParallel(make_train(config), parallel.devices)
+    for trainer, manager in zip(parallel.member_trainers, managers, strict=True):
+        alone = SeedParallel(trainer, parallel.devices)
         state, meta = restore_checkpoint(manager, chunk, alone)
         states.append(state)
         histories.append(meta["history"])

@@ -23,6 +23,7 @@ from typing import Any, NamedTuple
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 
 from autosafe_jax import cbf, safety
 from autosafe_jax.config import TrainConfig
@@ -502,13 +503,34 @@ register(
 
 
 def grid_key(method: Method) -> tuple:
-    """Methods with equal keys can share one vmapped program (``stack_methods``): the same
-    observation size for the networks, cost critic or not, and method states of the same
-    structure, shapes and dtypes. A ``solo`` method's key is unique to it."""
+    """Methods with equal keys can share one vmapped program (``stack_methods``): cost critic
+    or not, and method states of the same structure, shapes and dtypes. The observation size
+    is not part of it: a member that sees fewer features (``obs_extra``) than the program's
+    widest is fed zeros in front of its own (``widen_to``). A ``solo`` method's key is unique
+    to it."""
     state = jax.eval_shape(method.init_state)
     leaves = tuple((x.shape, str(x.dtype)) for x in jax.tree.leaves(state))
     solo = method.name if method.solo else None
-    return (method.obs_extra, method.cost_critic, str(jax.tree.structure(state)), leaves, solo)
+    return (method.cost_critic, str(jax.tree.structure(state)), leaves, solo)
+
+
+def widen_to(x: Any, shape: tuple[int, ...]) -> Any:
+    """``x`` (a jax or numpy array) padded with zeros at the start of every axis to ``shape``
+    (each axis at least as long already). A member of a grid sees its features after the
+    zeros, and the rows of its first layers' kernels that face them start as zeros; the
+    zeros' gradients are zero, so those rows stay zero and the member computes what it
+    computes alone, to float rounding."""
+    widths = [(want - have, 0) for have, want in zip(x.shape, shape, strict=True)]
+    if any(w < 0 for w, _ in widths):
+        raise ValueError(f"cannot widen shape {x.shape} to {shape}: it is longer on some axis")
+    if not any(w for w, _ in widths):
+        return x
+    return (np if isinstance(x, np.ndarray) else jnp).pad(x, widths)
+
+
+def narrow_to(x: Any, shape: tuple[int, ...]) -> Any:
+    """The inverse of ``widen_to``: the last ``shape[i]`` entries of ``x`` along each axis."""
+    return x[tuple(slice(have - want, None) for have, want in zip(x.shape, shape, strict=True))]
 
 
 def stack_methods(methods: tuple[Method, ...]) -> Method:
@@ -516,7 +538,9 @@ def stack_methods(methods: tuple[Method, ...]) -> Method:
     ``{"member": () int32 index into methods, "state": that method's state}`` and every
     function dispatches on the member with ``lax.switch``. Vmapped over runs whose members
     differ, the switch computes every member's branch and selects, so the networks and the SAC
-    update of all runs are batched together while each run follows its own method exactly."""
+    update of all runs are batched together while each run follows its own method exactly.
+    The networks see the widest member's features (``obs_extra`` is the members' largest);
+    a member with fewer sees zeros in front of its own (``widen_to``)."""
     if len({grid_key(m) for m in methods}) != 1:
         raise ValueError(
             f"methods {[m.name for m in methods]} cannot share a program (grid_key differs)"
@@ -542,6 +566,12 @@ def stack_methods(methods: tuple[Method, ...]) -> Method:
         new = dispatch(lambda m: lambda s: m.update_state(s, ctx), state)
         return {"member": state["member"], "state": new}
 
+    extra = max(m.obs_extra for m in methods)
+
+    def observe(obs, state, progress):
+        wide = (*obs.shape[:-1], obs.shape[-1] + extra)
+        return dispatch(lambda m: lambda s: widen_to(m.observe(obs, s, progress), wide), state)
+
     first = methods[0]
     return Method(
         name="+".join(m.name for m in methods),
@@ -553,10 +583,8 @@ def stack_methods(methods: tuple[Method, ...]) -> Method:
         cost=lambda v, e, ne, c, state: dispatch(lambda m: lambda s: m.cost(v, e, ne, c, s), state),
         init_state=lambda: {"member": jnp.int32(0), "state": first.init_state()},
         update_state=update_state,
-        observe=lambda obs, state, progress: dispatch(
-            lambda m: lambda s: m.observe(obs, s, progress), state
-        ),
-        obs_extra=first.obs_extra,
+        observe=observe,
+        obs_extra=extra,
         cost_critic=first.cost_critic,
         cost_weight=lambda state: dispatch(lambda m: m.cost_weight, state),
         needs_envelope=any(m.needs_envelope for m in methods),

@@ -7,13 +7,13 @@
 For each task (``--tasks``) and each seed count per method (``--seeds``: the paper's 5, and a
 wider 20, since a GPU wants width), the methods (``--methods``, the paper's seven) are laid
 out as the sweep's grid would lay them out on one device with no cap on runs per program
-(``grid.group_runs``: every method with the same ``methods.grid_key`` in one program; AdaLam
-and SAC-Lagrangian form programs of their own). Each program is compiled and timed in a fresh
-process by ``experiments.bench``'s worker (``program_point``: compile time, ``--warm-chunks``
-untimed and ``--timed-chunks`` timed whole chunks of ``--chunk-steps`` env steps, each ending
-with its 5-episode evaluation). A grid's rate is the sweep's: all its seed-steps over all its
-programs' timed chunk seconds, compile excluded. The quadrotor's Figure-4 panel (3.5e7
-seed-steps) is projected in hours at the 5-seed grid's rate.
+(``grid.group_runs``: every method with the same ``methods.grid_key`` in one program;
+SAC-Lagrangian, with its cost critic, forms a program of its own). Each program is compiled
+and timed in a fresh process by ``experiments.bench``'s worker (``program_point``: compile
+time, ``--warm-chunks`` untimed and ``--timed-chunks`` timed whole chunks of ``--chunk-steps``
+env steps, each ending with its 5-episode evaluation). A grid's rate is the sweep's: all its
+seed-steps over all its programs' timed chunk seconds, compile excluded. The quadrotor's
+Figure-4 panel (3.5e7 seed-steps) is projected in hours at the 5-seed grid's rate.
 
 Runs on the GPU image's own jax (0.11 with the CUDA plugin) without brax or mujoco: the ODE
 tasks need neither. A global time guard (``--budget-s``) bounds the whole run: a program that

@@ -147,14 +147,12 @@ def test_grid_programs_and_the_sweep_rate_both_ways():
     methods = bench.PAPER_METHODS.split(",")
     assert bench.sweep_programs("cartpole", methods, grid=True, seeds=5, devices=2) == [
         ["autosafe", "sac"],
-        ["simplex", "residual"],
-        ["adalam"],
-        ["lyapunov"],
+        ["simplex", "adalam"],
+        ["residual", "lyapunov"],
         ["lagrangian"],
     ]
     assert bench.sweep_programs("cartpole", methods, grid=True, seeds=1, devices=2) == [
-        ["autosafe", "sac", "simplex", "residual", "lyapunov"],
-        ["adalam"],
+        ["autosafe", "sac", "simplex", "adalam", "residual", "lyapunov"],
         ["lagrangian"],
     ]
     assert bench.sweep_programs("cartpole", methods, grid=False) == [[m] for m in methods]

@@ -136,7 +136,7 @@ def test_a_missing_module_of_another_kind_is_not_renamed(monkeypatch):
 def test_the_gpu_grid_puts_every_compatible_method_in_one_program():
     programs = bench_gpu.plan_programs("quadrotor", bench_gpu.PAPER_METHODS.split(","), 20)
     assert sorted(m for p in programs for m in p) == sorted(bench_gpu.PAPER_METHODS.split(","))
-    assert len(programs) == 3 and ["adalam"] in programs and ["lagrangian"] in programs
+    assert len(programs) == 2 and ["lagrangian"] in programs and "adalam" in programs[0]
 
 
 def test_grid_summary_is_the_sweeps_rate_and_none_unless_complete():

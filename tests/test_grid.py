@@ -14,17 +14,24 @@ import pytest
 from autosafe_jax import load_policy
 from autosafe_jax.config import smoke_config
 from autosafe_jax.grid import GridParallel, group_runs, run_grid, split_by_capacity
-from autosafe_jax.methods import MethodContext, get_method, grid_key, stack_methods
+from autosafe_jax.methods import (
+    MethodContext,
+    get_method,
+    grid_key,
+    narrow_to,
+    stack_methods,
+    widen_to,
+)
 from autosafe_jax.runner import read_metrics, run
 from autosafe_jax.train import make_train
 
 GRID = ("autosafe", "sac", "simplex", "residual", "lyapunov")
 
 
-def test_grid_keys_put_the_papers_methods_into_three_programs():
-    keys = {name: grid_key(get_method(name)) for name in GRID}
-    assert len(set(keys.values())) == 1
-    others = ("adalam", "lagrangian", "cbf", "adalam-learned")
+def test_grid_keys_put_the_papers_methods_into_two_programs():
+    keys = {name: grid_key(get_method(name)) for name in (*GRID, "adalam", "adalam-exp")}
+    assert len(set(keys.values())) == 1  # AdaLam's extra input no longer keeps it apart
+    others = ("lagrangian", "cbf", "adalam-learned")
     assert all(grid_key(get_method(n)) != keys["sac"] for n in others)
     assert len({grid_key(get_method(n)) for n in others}) == len(others)
     with pytest.raises(ValueError, match="cannot share a program"):
@@ -61,6 +68,27 @@ def test_stacked_method_is_each_member_exactly():
     assert float(get_method("lyapunov").shape_reward(1.0, e[0, 0], e[0, 1], c, {})) != 1.0
 
 
+def test_a_member_that_sees_fewer_features_gets_zeros_in_front_and_narrows_back():
+    lyapunov, adalam = get_method("lyapunov"), get_method("adalam")
+    grid = stack_methods((lyapunov, adalam))
+    assert grid.obs_extra == 1
+    obs = jnp.arange(8.0).reshape(2, 4) + 1.0
+    progress = jnp.float32(0.5)
+    seen = [grid.observe(obs, {"member": jnp.int32(m), "state": {}}, progress) for m in (0, 1)]
+    np.testing.assert_array_equal(seen[0], np.concatenate([np.zeros((2, 1)), obs], axis=1))
+    np.testing.assert_array_equal(seen[1], adalam.observe(obs, {}, progress))
+    # A kernel (in, out) widened for the zero input and narrowed back is the same array, and
+    # the zero rows face the zero features: the product is unchanged.
+    kernel = np.arange(12.0, dtype=np.float32).reshape(4, 3)
+    wide = widen_to(kernel, (5, 3))
+    np.testing.assert_array_equal(wide[0], 0.0)
+    np.testing.assert_array_equal(narrow_to(wide, (4, 3)), kernel)
+    np.testing.assert_allclose(np.asarray(seen[0]) @ wide, np.asarray(obs) @ kernel)
+    assert widen_to(kernel, (4, 3)) is kernel
+    with pytest.raises(ValueError, match=r"cannot widen shape \(4, 3\) to \(3, 3\)"):
+        widen_to(kernel, (3, 3))
+
+
 def test_stacked_state_update_and_cost_weight_follow_the_member():
     learned = get_method("adalam-learned")
     grid = stack_methods((learned, learned))
@@ -87,11 +115,15 @@ def _configs(names, **overrides):
     return [smoke_config("cartpole", n, seeds=2, **overrides) for n in names]
 
 
+# Lyapunov sees one feature fewer than AdaLam (its lam): in the grid it is fed a zero in front.
+MEMBERS = ("lyapunov", "adalam", "autosafe")
+
+
 def test_a_member_in_the_grid_agrees_with_its_run_alone(tmp_path):
-    """Lyapunov (SAC's update with a shaped reward) over a whole smoke run (150 updates, two
-    chunks) agrees to float rounding; AutoSafe agrees over its first chunk (50 updates) and
-    stays without violations."""
-    names = ("lyapunov", "autosafe")
+    """Lyapunov (SAC's update with a shaped reward, its input widened) and AdaLam over a whole
+    smoke run (150 updates, two chunks) agree to float rounding; AutoSafe agrees over its first
+    chunk (50 updates) and stays without violations."""
+    names = MEMBERS
     configs = _configs(names, **CHUNKS)
     grid = run_grid(configs, [tmp_path / "grid" / n for n in names], log=print)
     keys = ("eval_return", "lam_mean", "critic_loss", "train_return", "actor_loss")
@@ -120,22 +152,28 @@ def test_a_member_in_the_grid_agrees_with_its_run_alone(tmp_path):
 
 def test_grid_run_directories_resume_alone_or_as_grid_and_load(tmp_path):
     # The grid and the first member alone are the test above's programs (the cache holds them).
-    names = ("lyapunov", "autosafe")
+    names = MEMBERS
     configs = _configs(names, **CHUNKS)
     dirs = [tmp_path / n for n in names]
     run_grid(configs, dirs, log=lambda _: None, max_chunks=1)
-    assert [len(read_metrics(d)) for d in dirs] == [2, 2]
-    assert group_runs(configs, dirs) == [[0, 1]]  # both after chunk 0
-    # One member finishes alone (a grid-made checkpoint holds only its seeds: 2, not padded).
+    assert [len(read_metrics(d)) for d in dirs] == [2, 2, 2]
+    assert group_runs(configs, dirs, per_device=6) == [[0, 1, 2]]  # all after chunk 0
+    # One member finishes alone: a grid-made checkpoint holds only its seeds (2, not padded)
+    # and its own input size (Lyapunov's widened kernels narrowed back).
     alone = run(configs[0], dirs[0], log=lambda _: None)
     assert [r["step"] for r in alone] == [100, 100, 200, 200]
-    assert group_runs(configs, dirs) == [[1]]
-    run_grid([configs[1]], [dirs[1]], log=lambda _: None)  # a grid of one resumes too
-    done = json.loads((dirs[1] / "done.json").read_text())
-    assert done["program"] == "autosafe" and "program" not in json.loads(
+    assert group_runs(configs, dirs, per_device=6) == [[1, 2]]
+    run_grid(configs[1:], dirs[1:], log=lambda _: None)  # the other two resume as a grid
+    done = json.loads((dirs[2] / "done.json").read_text())
+    assert done["program"] == "adalam+autosafe" and "program" not in json.loads(
         (dirs[0] / "done.json").read_text()
     )
-    policy = load_policy(dirs[1], seed_index=1)
+    for run_dir in dirs[:2]:  # both input sizes load as trained alone
+        policy = load_policy(run_dir, seed_index=1)
+        state = policy.env.reset(jax.random.PRNGKey(0))
+        action, _ = policy(state.obs, state.safety_state, jax.random.PRNGKey(1))
+        assert action.shape == (1,) and np.isfinite(float(action[0]))
+    policy = load_policy(dirs[2], seed_index=1)
     state = policy.env.reset(jax.random.PRNGKey(0))
     action, extras = policy(state.obs, state.safety_state, jax.random.PRNGKey(1))
     assert action.shape == (1,) and np.isfinite(float(extras["risk"]))
