@@ -144,10 +144,13 @@ class GridParallel(SeedParallel):
         size) as arrays on the first device, copied from the devices' shards one member at a
         time (a grid's replay buffers can be gigabytes; a device-side gather would need a
         collective)."""
-        rows = self.rows[m]
-        mine = unwrapped(jax.tree.map(lambda x: host_rows(x, rows), state))
-        mine = jax.tree.map(lambda x, s: narrow_to(x, (len(rows), *s.shape)), mine, self.narrow[m])
-        return jax.device_put(mine, self.devices[0])
+        rows, device = self.rows[m], self.devices[0]
+
+        def own(x: jax.Array, alone: jax.ShapeDtypeStruct) -> jax.Array:
+            # Leaf by leaf, so that at most one leaf is held twice.
+            return jax.device_put(narrow_to(host_rows(x, rows), (len(rows), *alone.shape)), device)
+
+        return jax.tree.map(own, unwrapped(state), self.narrow[m])
 
     def join(self, states: list[TrainState]) -> TrainState:
         """The grid's state from each member's standalone state (seeds rows first)."""
