@@ -41,7 +41,7 @@ from autosafe_jax.host import cpu_model, host_fingerprint
 from autosafe_jax.native_noise import drop_native_noise
 from autosafe_jax.runlock import writer_lock
 from autosafe_jax.sittings import begin_sitting, done_summary, note_chunk, read_sittings
-from autosafe_jax.stop import RunInterrupted, stopped_text, uninterrupted
+from autosafe_jax.stop import RunInterrupted, raise_if_stopped, stopped_text, uninterrupted
 from autosafe_jax.storage import (
     DiskFullError,
     directory_bytes,
@@ -207,10 +207,12 @@ class SegmentedChunk(NamedTuple):
         self, state: TrainState, on_segment: Callable[[TrainState], None] | None = None
     ) -> tuple[TrainState, dict]:
         """Run one chunk from ``state``; ``on_segment(state)`` after every segment but the
-        last (for progress reports; the state is donated to the next call, read it there)."""
+        last (for progress reports; the state is donated to the next call, read it there).
+        A stop signal whose exception Python dropped is raised after the segment."""
         sums = self.zero_sums(state.step)
         for index in range(self.segments):
             state, sums = self.segment(state, sums)
+            raise_if_stopped()
             if on_segment is not None and index + 1 < self.segments:
                 on_segment(state)
         return self.finish(state, sums)

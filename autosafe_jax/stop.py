@@ -6,6 +6,12 @@ segment (at most ``segment_target_steps`` steps) returns. A signal that arrives 
 checkpoint and metrics are being written is held until they are complete (``uninterrupted``), so
 a finished chunk is always kept. The training loop adds where the run stopped to the exception;
 the CLI prints it with the command that resumes, and exits with ``128 + signal``.
+
+Python drops an exception raised inside a garbage-collection callback (JAX runs one), so the
+signal is also recorded and ``raise_if_stopped`` raises it at the next safe point (after each
+segment). ``hold_stop_signals`` covers a process's first seconds, while JAX imports: a signal
+then is only recorded, and ``stop_on_signals`` raises it as it begins, so an early Ctrl-C ends
+the sweep with its one-line message instead of a traceback or not at all.
 """
 
 from __future__ import annotations
@@ -14,7 +20,7 @@ import contextlib
 import signal
 from collections.abc import Iterator
 
-_STATE: dict = {"critical": 0, "deferred": None}
+_STATE: dict = {"critical": 0, "deferred": None, "pending": None}
 
 
 class RunInterrupted(Exception):
@@ -36,19 +42,59 @@ def _handler(signum: int, _frame) -> None:
     if _STATE["critical"]:
         _STATE["deferred"] = signum
         return
+    _STATE["pending"] = signum
     raise RunInterrupted(signum)
+
+
+def _record(signum: int, _frame) -> None:
+    _STATE["pending"] = signum
+
+
+def hold_stop_signals() -> None:
+    """Until ``stop_on_signals`` begins, SIGINT and SIGTERM are recorded, not raised (call it
+    first thing in a command-line entry point, before the slow imports)."""
+    for signum in (signal.SIGINT, signal.SIGTERM):
+        signal.signal(signum, _record)
+
+
+def take_held_signal() -> int | None:
+    """The stop signal recorded and not yet raised to a ``stop_on_signals`` block (one that
+    arrived during ``hold_stop_signals``, or whose exception Python dropped), now forgotten;
+    None when there is none."""
+    signum, _STATE["pending"] = _STATE["pending"], None
+    return signum
+
+
+def raise_if_stopped() -> None:
+    """Raise ``RunInterrupted`` for the signal of ``take_held_signal``; a no-op without one."""
+    signum = take_held_signal()
+    if signum is not None:
+        raise RunInterrupted(signum)
 
 
 @contextlib.contextmanager
 def stop_on_signals() -> Iterator[None]:
     """Within the block, SIGINT and SIGTERM raise ``RunInterrupted`` (enter it in the main
-    thread); the previous handlers come back when it ends."""
+    thread; a signal held by ``hold_stop_signals`` raises as it begins); the previous
+    handlers come back when it ends."""
     previous = {s: signal.signal(s, _handler) for s in (signal.SIGINT, signal.SIGTERM)}
     try:
+        raise_if_stopped()
         yield
     finally:
+        take_held_signal()
         for signum, handler in previous.items():
             signal.signal(signum, handler)
+
+
+def release_stop_signals() -> None:
+    """Python's own handlers again after ``hold_stop_signals`` (SIGINT raises
+    ``KeyboardInterrupt``, SIGTERM ends the process); a signal still held is delivered now."""
+    signal.signal(signal.SIGINT, signal.default_int_handler)
+    signal.signal(signal.SIGTERM, signal.SIG_DFL)
+    held = take_held_signal()
+    if held is not None:
+        signal.raise_signal(held)
 
 
 @contextlib.contextmanager
@@ -78,4 +124,13 @@ def stopped_text(label: str, signum: int, chunk: int, chunk_steps: int, saved: i
     )
 
 
-__all__ = ["RunInterrupted", "stop_on_signals", "stopped_text", "uninterrupted"]
+__all__ = [
+    "RunInterrupted",
+    "hold_stop_signals",
+    "raise_if_stopped",
+    "release_stop_signals",
+    "stop_on_signals",
+    "stopped_text",
+    "take_held_signal",
+    "uninterrupted",
+]

@@ -359,8 +359,12 @@ def submit(
 def stop_requests() -> Iterator[list[int]]:
     """Within the block SIGINT and SIGTERM are only recorded, in the yielded list: an
     exception raised by a signal handler inside ``ray.wait`` (Cython) surfaces as a
-    ``SystemError`` there, so the driver polls the list between waits instead."""
-    caught: list[int] = []
+    ``SystemError`` there, so the driver polls the list between waits instead. A signal held
+    since the process began (``autosafe_jax.stop.hold_stop_signals``) is in it at once."""
+    from autosafe_jax.stop import take_held_signal
+
+    held = take_held_signal()
+    caught: list[int] = [] if held is None else [held]
     stops = (signal.SIGINT, signal.SIGTERM)
     previous = {s: signal.signal(s, lambda signum, _frame: caught.append(signum)) for s in stops}
     try:
@@ -445,6 +449,8 @@ def submit_and_follow(
 ) -> list[str]:
     """Submit the programs' tasks and follow them (``follow``, until done or ``stopped``);
     the failed programs' lines."""
+    if stopped:  # held since the process began: nothing is submitted
+        return []
     log = lambda line: print(line, file=sys.stderr, flush=True)  # noqa: E731
     warning = resource_warning(ray.nodes(), args.cluster_cpus, args.cluster_gpus)
     if warning:

@@ -21,9 +21,16 @@ import sys
 import time
 from pathlib import Path
 
-from autosafe_jax.config import WARMUP_ACTIONS, TrainConfig, paper_config
-from autosafe_jax.methods import method_names
-from autosafe_jax.tasks import task_names
+from autosafe_jax.stop import hold_stop_signals  # the standard library only
+
+if __name__ == "__main__":
+    # Before JAX imports (the first seconds): a Ctrl-C then ends the sweep with its one-line
+    # message when training would begin, not with a traceback, nor lost in JAX's GC callback.
+    hold_stop_signals()
+
+from autosafe_jax.config import WARMUP_ACTIONS, TrainConfig, paper_config  # noqa: E402
+from autosafe_jax.methods import method_names  # noqa: E402
+from autosafe_jax.tasks import task_names  # noqa: E402
 
 # The methods of the paper's Figure 4, AutoSafe, SAC and Simplex first (the comparison that
 # matters most is complete soonest); the CBF filter (App. E.5), the AdaLam variants (E.3) and
@@ -596,17 +603,39 @@ def main(argv: list[str] | None = None) -> int:
         code = run_programs(programs, configs, run_dirs, left, argv_used)
     if code:
         return code
-
-    print(
-        f"sweep {args.task}: {', '.join(methods)} x {args.seeds} seeds done in "
-        f"{time.perf_counter() - started:.0f} s",
-        file=sys.stderr,
-    )
     if not args.no_plot:
-        from experiments.plot import plot_task
+        return finish_with_figure(args, methods, out, started)
+    print(done_text(args, methods, started), file=sys.stderr)
+    return 0
 
+
+def done_text(args: argparse.Namespace, methods: list[str], started: float) -> str:
+    """The sweep's last line: what it ran and how long it took."""
+    seconds = time.perf_counter() - started
+    return f"sweep {args.task}: {', '.join(methods)} x {args.seeds} seeds done in {seconds:.0f} s"
+
+
+def finish_with_figure(
+    args: argparse.Namespace, methods: list[str], out: Path, started: float
+) -> int:
+    """Say the sweep is done and draw the task's figure; a Ctrl-C while it draws (Python's
+    own handling again, ``release_stop_signals``) loses only the figure, and says so."""
+    from autosafe_jax.stop import release_stop_signals
+    from experiments.plot import plot_task
+
+    print(done_text(args, methods, started), file=sys.stderr)
+    try:
+        release_stop_signals()
         path = plot_task(args.task, out)
-        print(f"figure: {path}", file=sys.stderr)
+    except KeyboardInterrupt:
+        command = shlex.join(["python", "-m", "experiments.plot", "--task", args.task])
+        print(
+            f"stopped by SIGINT while drawing the figure; every run is finished; draw it with: "
+            f"{command} --out {shlex.quote(str(out))}",
+            file=sys.stderr,
+        )
+        return 128 + signal.SIGINT
+    print(f"figure: {path}", file=sys.stderr)
     return 0
 
 

@@ -9,6 +9,7 @@ import subprocess
 import sys
 import time
 from pathlib import Path
+from types import SimpleNamespace
 
 import pytest
 
@@ -139,6 +140,66 @@ def test_a_stop_signal_says_where_the_run_stopped_and_keeps_every_finished_chunk
     assert done.returncode == 0, done.stderr[-2000:]
     rows = read_metrics(run_dir)
     assert [r["chunk"] for r in rows] == list(range(3)) and rows[: len(kept)] == kept
+
+
+@pytest.mark.parametrize("after_s", [0.3, 1.0, 2.0])
+def test_a_ctrl_c_in_the_sweeps_first_seconds_ends_it_with_the_one_line_stop(tmp_path, after_s):
+    """SIGINT while the sweep still imports JAX (its first seconds): the sweep ends with
+    130 and its stop line, no traceback, nothing trained. Before ``hold_stop_signals`` this
+    printed a KeyboardInterrupt traceback, or Python dropped the exception inside JAX's
+    garbage-collection callback and the sweep trained on as if no Ctrl-C had come."""
+    proc = subprocess.Popen(
+        _sweep(tmp_path, "sac"), cwd=ROOT, stderr=subprocess.PIPE, stdout=subprocess.DEVNULL
+    )
+    time.sleep(after_s)
+    proc.send_signal(signal.SIGINT)
+    _, err = proc.communicate(timeout=300)
+    err = err.decode()
+    assert proc.returncode == 128 + signal.SIGINT, err
+    assert "Traceback" not in err and "Exception ignored" not in err, err
+    lines = err.strip().splitlines()
+    assert "stopped by SIGINT" in lines[-2], err
+    assert lines[-1].startswith("resume with the same command: "), err
+    assert not read_metrics_safely(tmp_path / "glucose" / "sac")
+
+
+def test_a_stop_whose_exception_python_dropped_is_raised_after_the_segment():
+    """A stop signal's ``RunInterrupted`` swallowed where it was raised (as Python does inside
+    a garbage-collection callback) is raised by the chunk after that segment, and the next
+    segment never runs; a signal held before the block raises as the block begins."""
+    from autosafe_jax.runner import SegmentedChunk
+    from autosafe_jax.stop import (
+        RunInterrupted,
+        hold_stop_signals,
+        stop_on_signals,
+        take_held_signal,
+    )
+
+    ran: list[int] = []
+
+    def segment(state, sums):
+        ran.append(len(ran))
+        try:
+            signal.raise_signal(signal.SIGTERM)
+        except RunInterrupted:
+            pass  # dropped, as in a GC callback
+        return state, sums
+
+    chunk = SegmentedChunk(lambda step: 0, segment, lambda state, sums: (state, {}), 3)
+    previous = {s: signal.getsignal(s) for s in (signal.SIGINT, signal.SIGTERM)}
+    try:
+        with pytest.raises(RunInterrupted) as stop, stop_on_signals():
+            chunk(SimpleNamespace(step=0))
+        assert stop.value.signum == signal.SIGTERM and len(ran) == 1
+        assert take_held_signal() is None  # the block leaves nothing held
+        hold_stop_signals()
+        signal.raise_signal(signal.SIGINT)  # recorded, not raised
+        with pytest.raises(RunInterrupted) as early, stop_on_signals():
+            ran.append(-1)  # never reached
+        assert early.value.signum == signal.SIGINT and ran == [0]
+    finally:
+        for signum, handler in previous.items():
+            signal.signal(signum, handler)
 
 
 def read_metrics_safely(run_dir: Path) -> list[dict]:

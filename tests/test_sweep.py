@@ -229,3 +229,24 @@ def test_a_stop_outside_a_chunk_is_named_with_the_command_that_resumes(monkeypat
         lines = capsys.readouterr().err.strip().splitlines()
         assert lines[0] == expected
         assert lines[1].endswith("-m experiments.sweep --task glucose")
+
+
+def test_a_ctrl_c_while_the_figure_is_drawn_loses_only_the_figure(monkeypatch, capsys, tmp_path):
+    """The runs are finished when the figure is drawn: a Ctrl-C then ends the sweep with 130
+    and one line that says so and gives the command that draws the figure."""
+    import argparse
+    import time
+
+    import experiments.plot as plot
+    import experiments.sweep as sweep
+
+    def interrupted(*_):
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(plot, "plot_task", interrupted)
+    args = argparse.Namespace(task="glucose", seeds=5)
+    code = sweep.finish_with_figure(args, ["sac"], tmp_path, time.perf_counter())
+    lines = capsys.readouterr().err.strip().splitlines()
+    assert code == 130 and lines[0].startswith("sweep glucose: sac x 5 seeds done in ")
+    assert "every run is finished" in lines[1]
+    assert lines[1].endswith(f"python -m experiments.plot --task glucose --out {tmp_path}")
