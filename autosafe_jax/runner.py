@@ -123,11 +123,19 @@ class SeedParallel:
         self.sharding = NamedSharding(self.mesh, self.spec)
         sharded = self.sharded
         self.init = jit_once(sharded(trainer.init), self.devices)
-        self.chunk = jax.jit(sharded(trainer.train_chunk), donate_argnums=0)
+        # Every output under the run axis's spec, as the inputs are: XLA hands a zero-size leaf
+        # (MJX's ``eq_active`` of a robot without equality constraints, shape (seeds, 0)) back
+        # replicated, and the next call of a compiled program would refuse it.
+        out = self.sharding
+        self.chunk = jax.jit(sharded(trainer.train_chunk), donate_argnums=0, out_shardings=out)
         # The host loop's pieces of a chunk: running sums, a segment of steps, the chunk's end.
-        self.zero_sums = jax.jit(sharded(lambda step: trainer.zero_sums()))
-        self.segment = jax.jit(sharded(trainer.train_segment), donate_argnums=(0, 1))
-        self.finish = jax.jit(sharded(trainer.finish_chunk), donate_argnums=(0, 1))
+        self.zero_sums = jax.jit(sharded(lambda step: trainer.zero_sums()), out_shardings=out)
+        self.segment = jax.jit(
+            sharded(trainer.train_segment), donate_argnums=(0, 1), out_shardings=out
+        )
+        self.finish = jax.jit(
+            sharded(trainer.finish_chunk), donate_argnums=(0, 1), out_shardings=out
+        )
 
     def sharded(self, fn: Callable) -> Callable:
         """``fn`` (unbatched) vmapped over the run axis and sharded over the devices."""

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import os
 import subprocess
 import sys
 
@@ -405,6 +406,55 @@ def test_a_fresh_state_has_the_layout_a_restored_one_gets():
         fresh = jax.tree.leaves(parallel.initial_state())
         restored = jax.tree.leaves(parallel.abstract_state())
         assert [x.sharding for x in fresh] == [x.sharding for x in restored], len(devices)
+
+
+ZERO_SIZE_LEAF = """
+from types import SimpleNamespace
+from typing import NamedTuple
+import jax, jax.numpy as jnp, numpy as np
+from autosafe_jax.runner import SeedParallel
+
+class State(NamedTuple):
+    step: jax.Array
+    empty: jax.Array
+
+def advance(ts, sums):
+    return ts._replace(step=ts.step + 1), {"n": sums["n"] + 1.0}
+
+trainer = SimpleNamespace(
+    config=SimpleNamespace(seed=0, seeds=2, chunk_steps=2, segment_steps=1),
+    init=lambda key: State(step=jnp.int32(0), empty=jnp.zeros((0,))),
+    zero_sums=lambda: {"n": jnp.float32(0.0)},
+    train_segment=advance,
+    finish_chunk=lambda ts, sums: (ts, sums),
+    train_chunk=lambda ts: advance(*advance(ts, {"n": jnp.float32(0.0)})),
+)
+parallel = SeedParallel(trainer)
+assert parallel.num_devices == 2, jax.devices()
+program, _ = parallel.compile_segmented(parallel.initial_state())
+state = parallel.initial_state()
+for _ in range(2):
+    state, sums = program(state)
+chunk, _ = parallel.compile(parallel.initial_state())
+again, _ = chunk(chunk(parallel.initial_state())[0])
+assert np.all(np.asarray(state.step) == 4) and np.all(np.asarray(again.step) == 4)
+assert np.all(np.asarray(sums["n"]) == 2.0)
+assert state.empty.sharding == parallel.sharding == again.empty.sharding
+print("OK")
+"""
+
+
+def test_a_zero_size_leaf_keeps_the_run_axis_layout_from_call_to_call():
+    """A state leaf of zero size (MJX's ``eq_active`` of a robot without equality constraints,
+    shape (seeds, 0)) comes back from every program under the run axis's spec, so on two
+    devices the compiled segment and chunk take their own output again. XLA handed it back
+    replicated, and the quadruped's second segment on two devices failed with "compiled for
+    input shardings that disagree" (a process of its own: this one has one device)."""
+    env = {**os.environ, "XLA_FLAGS": "--xla_force_host_platform_device_count=2"}
+    done = subprocess.run(
+        [sys.executable, "-c", ZERO_SIZE_LEAF], capture_output=True, text=True, env=env
+    )
+    assert done.returncode == 0 and done.stdout.strip() == "OK", done.stderr[-3000:]
 
 
 def test_warmup_actions_uniform_or_the_fresh_actors_own():
