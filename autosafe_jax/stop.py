@@ -20,7 +20,7 @@ import contextlib
 import signal
 from collections.abc import Iterator
 
-_STATE: dict = {"critical": 0, "deferred": None, "pending": None}
+_STATE: dict = {"critical": 0, "deferred": None, "pending": None, "before_hold": None}
 
 
 class RunInterrupted(Exception):
@@ -53,8 +53,7 @@ def _record(signum: int, _frame) -> None:
 def hold_stop_signals() -> None:
     """Until ``stop_on_signals`` begins, SIGINT and SIGTERM are recorded, not raised (call it
     first thing in a command-line entry point, before the slow imports)."""
-    for signum in (signal.SIGINT, signal.SIGTERM):
-        signal.signal(signum, _record)
+    _STATE["before_hold"] = {s: signal.signal(s, _record) for s in (signal.SIGINT, signal.SIGTERM)}
 
 
 def take_held_signal() -> int | None:
@@ -88,10 +87,14 @@ def stop_on_signals() -> Iterator[None]:
 
 
 def release_stop_signals() -> None:
-    """Python's own handlers again after ``hold_stop_signals`` (SIGINT raises
-    ``KeyboardInterrupt``, SIGTERM ends the process); a signal still held is delivered now."""
-    signal.signal(signal.SIGINT, signal.default_int_handler)
-    signal.signal(signal.SIGTERM, signal.SIG_DFL)
+    """The handlers from before ``hold_stop_signals`` again (Python's own in a fresh process:
+    SIGINT raises ``KeyboardInterrupt``, SIGTERM ends it), and a signal still held is
+    delivered now; a no-op where nothing was held (``main`` called from Python)."""
+    previous, _STATE["before_hold"] = _STATE["before_hold"], None
+    if previous is None:
+        return
+    for signum, handler in previous.items():
+        signal.signal(signum, handler)
     held = take_held_signal()
     if held is not None:
         signal.raise_signal(held)
