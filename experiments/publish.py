@@ -601,16 +601,26 @@ def tried_kind(root: Path) -> str:
 
 def peak_kind(root: Path) -> str:
     """The products' rates of ``make bench``'s ``peak`` section: the single products' mix and
-    the layer chain at 1, 3 and 8 runs per device (``root/bench.json``)."""
-    by_devices = json.loads((root / "bench.json").read_text())["peak"]["by_devices"]
+    the layer chain at 1, 3 and 8 runs per device (``root/bench.json``, or the JSON file
+    ``root``). Where the file has the ``flops`` section too, a last column gives the
+    seed-steps/s at which the loop would run if one update's FLOPs all ran at the mix's rate
+    and nothing else took time: the ceiling XLA's products put on the loop."""
+    path = root if root.suffix == ".json" else root / "bench.json"
+    data = json.loads(path.read_text())
+    by_devices = data["peak"]["by_devices"]
+    update_flops = data.get("flops", {}).get("update_flops")
     runs = sorted({r for v in by_devices.values() for r in v.get("chain_gflops", {})}, key=int)
     rows = [
         [d, f"{v['mix_gflops']:.0f}"]
         + [f"{v['chain_gflops'][r]:.0f}" if r in v.get("chain_gflops", {}) else "" for r in runs]
+        + ([f"{v['mix_gflops'] * 1e9 / update_flops:.0f}"] if update_flops else [])
         for d, v in sorted(by_devices.items())
     ]
     header = ["devices", "single products (mix), GFLOP/s"]
-    return table(header + [f"layer chain, {r} run(s)/device" for r in runs], rows)
+    header += [f"layer chain, {r} run(s)/device" for r in runs]
+    if update_flops:
+        header.append(f"seed-steps/s if one update ({update_flops / 1e6:.0f} MFLOP) ran at the mix")
+    return table(header, rows)
 
 
 PRODUCTS = MATMUL_DTYPES  # float32, then bfloat16: the tables' order

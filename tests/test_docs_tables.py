@@ -140,3 +140,23 @@ def test_indented_examples_are_not_blocks_and_bad_blocks_are_errors(tmp_path):
         refresh("x\n<!-- table:cartpole:nope -->\n<!-- /table -->\n", RESULTS)
     with pytest.raises(ValueError, match="no results directory"):
         render(RESULTS, "no-such-task", "summary")
+
+
+def test_the_peak_table_gives_the_products_ceiling_only_where_the_update_flops_are_known(tmp_path):
+    by_devices = {
+        "1": {"mix_gflops": 50.0, "chain_gflops": {"1": 40.0}},
+        "2": {"mix_gflops": 120.0, "chain_gflops": {"1": 110.0}},
+    }
+    measured = tmp_path / "peak.json"
+    measured.write_text(
+        json.dumps({"peak": {"by_devices": by_devices}, "flops": {"update_flops": 3e8}})
+    )
+    rows = render(tmp_path, "peak.json", "peak").splitlines()
+    assert rows[0].endswith("| seed-steps/s if one update (300 MFLOP) ran at the mix |")
+    # 120 GFLOP/s over 3e8 FLOP an update: 400 updates, one per seed-step.
+    assert rows[2:] == ["| 1 | 50 | 40 | 167 |", "| 2 | 120 | 110 | 400 |"]
+
+    # Without the flops section there is nothing to divide by, and no ceiling column.
+    measured.write_text(json.dumps({"peak": {"by_devices": by_devices}}))
+    rows = render(tmp_path, "peak.json", "peak").splitlines()
+    assert "ran at the mix" not in rows[0] and rows[3] == "| 2 | 120 | 110 |"
