@@ -599,6 +599,12 @@ def tried_kind(root: Path) -> str:
     return table(["cut tried", "shipped", "tried", "numbers"], rows)
 
 
+def products_ceiling(mix_gflops: float, update_flops: float) -> float:
+    """Seed-steps/s of a loop whose one update per seed-step (``update_flops``) is nothing but
+    products running at ``mix_gflops`` GFLOP/s: what XLA's products allow at best."""
+    return mix_gflops * 1e9 / update_flops
+
+
 def peak_kind(root: Path) -> str:
     """The products' rates of ``make bench``'s ``peak`` section: the single products' mix and
     the layer chain at 1, 3 and 8 runs per device (``root/bench.json``, or the JSON file
@@ -613,7 +619,7 @@ def peak_kind(root: Path) -> str:
     rows = [
         [d, f"{v['mix_gflops']:.0f}"]
         + [f"{v['chain_gflops'][r]:.0f}" if r in v.get("chain_gflops", {}) else "" for r in runs]
-        + ([f"{v['mix_gflops'] * 1e9 / update_flops:.0f}"] if update_flops else [])
+        + ([f"{products_ceiling(v['mix_gflops'], update_flops):.0f}"] if update_flops else [])
         for d, v in sorted(by_devices.items())
     ]
     header = ["devices", "single products (mix), GFLOP/s"]
@@ -701,6 +707,36 @@ def layout_kind(path: Path) -> str:
         )
     header = ["task", "products", "runs (one program)", "devices", "seed-steps/s"]
     return table(header + ["against the fewest runs", "Figure 4 panel at this rate, h"], rows)
+
+
+# The grid measurements the README's speed table shows, each with the same host's peak file.
+SPEED_MEASUREMENTS = (("bench.json", "bench.json"), ("grid-avx2-pairs.json", "peak-avx2.json"))
+
+
+def speed_kind(root: Path) -> str:
+    """The README's speed at a glance, from the ``SPEED_MEASUREMENTS`` files under ``root``:
+    per measurement and task, the machine, the whole sweep's seed-steps/s as the grid and one
+    method at a time (both measured in one run), their ratio, the grid's compile seconds, and
+    the products' ceiling on all devices (``products_ceiling``) from the peak file."""
+    rows = []
+    for grid_file, peak_file in SPEED_MEASUREMENTS:
+        data, peak = (json.loads((root / f).read_text()) for f in (grid_file, peak_file))
+        meta = data["meta"]
+        flags = "+".join(meta.get("cpu_flags") or []) or "flags not recorded"
+        machine = f"{meta['cpu']} ({flags}), {meta['when'][:10]}"
+        devices = max(peak["peak"]["by_devices"], key=int)
+        ceiling = products_ceiling(
+            peak["peak"]["by_devices"][devices]["mix_gflops"], peak["flops"]["update_flops"]
+        )
+        for task, n in data["grid"].items():
+            rows.append(
+                [machine, task, f"{n['grid_seed_steps_per_s']:.0f}"]
+                + [f"{n['single_seed_steps_per_s']:.0f}", f"{n['grid_speedup']:.2f}x"]
+                + [f"{n['grid_compile_s']:.0f}", f"{ceiling:.0f}"]
+            )
+    header = ["machine (2 cores)", "task", "grid, seed-steps/s", "one method at a time"]
+    header += ["grid / one at a time", "grid compile, s", "ceiling set by XLA's products"]
+    return table(header, rows)
 
 
 def within(value: float, values: list[float]) -> str:
@@ -887,6 +923,7 @@ KINDS: dict[str, Callable[[Path], str]] = {
     "precision": precision_kind,
     "layout": layout_kind,
     "grid": grid_kind,
+    "speed": speed_kind,
     "precision-check": precision_check_kind,
     "mismatch": mismatch_kind,
     "safe-controller": safe_controller_kind,

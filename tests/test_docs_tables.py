@@ -32,6 +32,7 @@ REQUIRED = {
         "deploy-demo:deploy",
         "mismatch/quadrotor:mismatch",
         "quadrotor:summary",
+        "../bench:speed",
     },
     "docs/deployment.md": {"deploy-demo:deploy", "../bench:latency"},
     "docs/results.md": {"pilot:runs"},
@@ -160,3 +161,29 @@ def test_the_peak_table_gives_the_products_ceiling_only_where_the_update_flops_a
     measured.write_text(json.dumps({"peak": {"by_devices": by_devices}}))
     rows = render(tmp_path, "peak.json", "peak").splitlines()
     assert "ran at the mix" not in rows[0] and rows[3] == "| 2 | 120 | 110 |"
+
+
+def test_the_speed_table_puts_each_machines_grid_beside_its_products_ceiling(tmp_path):
+    def grid(rate, single, flags):
+        numbers = {"grid_seed_steps_per_s": rate, "single_seed_steps_per_s": single}
+        numbers.update(grid_speedup=rate / single, grid_compile_s=40.2)
+        meta = {"cpu": "CPU", "when": "2026-12-22T08:00:00+00:00", **flags}
+        return {"meta": meta, "grid": {"cartpole": numbers}}
+
+    def peak(mix_two_devices):
+        by_devices = {"1": {"mix_gflops": 1.0}, "2": {"mix_gflops": mix_two_devices}}
+        return {"peak": {"by_devices": by_devices}, "flops": {"update_flops": 2e8}}
+
+    files = {
+        "bench.json": {**grid(300.0, 250.0, {}), **peak(100.0)},
+        "grid-avx2-pairs.json": grid(340.0, 310.0, {"cpu_flags": ["avx2", "fma"]}),
+        "peak-avx2.json": peak(90.0),
+    }
+    for name, data in files.items():
+        (tmp_path / name).write_text(json.dumps(data))
+    rows = render(tmp_path, "", "speed").splitlines()[2:]
+    # The ceiling is the two-device mix over one update's FLOPs: 1e11 / 2e8 = 500 seed-steps/s.
+    assert rows == [
+        "| CPU (flags not recorded), 2026-12-22 | cartpole | 300 | 250 | 1.20x | 40 | 500 |",
+        "| CPU (avx2+fma), 2026-12-22 | cartpole | 340 | 310 | 1.10x | 40 | 450 |",
+    ]
