@@ -73,3 +73,59 @@ def fast_bfloat16(flags: list[str] | None = None) -> bool:
     one of ``BFLOAT16_FLAGS``, i.e. whether ``matmul_dtype`` bfloat16 can speed training up."""
     flags = cpu_matrix_flags() if flags is None else flags
     return any(flag in flags for flag in BFLOAT16_FLAGS)
+
+
+def parse_cpus(text: str) -> set[int]:
+    """CPU core numbers from ``text``: comma-separated cores or ranges (``"0"``, ``"0,2"``,
+    ``"0-3"``); a one-line error naming ``text`` otherwise."""
+    cores: set[int] = set()
+    try:
+        for part in text.split(","):
+            first, _, last = part.strip().partition("-")
+            cores.update(range(int(first), int(last or first) + 1))
+    except ValueError:
+        raise SystemExit(
+            f"error: --cpus {text!r} is not a list of CPU cores; expected e.g. 0 or 0,1 or 0-3"
+        ) from None
+    if not cores:
+        raise SystemExit(f"error: --cpus {text!r} names no core; expected e.g. 0 or 0,1 or 0-3")
+    return cores
+
+
+def pin_to_cpus(text: str) -> set[int]:
+    """Keep this process on the CPU cores of ``text`` (``parse_cpus``): every thread it has now
+    and, as threads inherit it, every one it starts. Call it before JAX starts its runtime, so
+    XLA's thread pool sees only those cores. Where numbers are concerned this changes nothing
+    (tested: a pinned sweep repeats an unpinned one); it keeps two sweeps that share a
+    machine from interrupting each other's threads. Returns the cores."""
+    import os
+
+    cores = parse_cpus(text)
+    if not hasattr(os, "sched_setaffinity"):
+        raise SystemExit(f"error: --cpus {text!r} needs Linux (os.sched_setaffinity)")
+    allowed = os.sched_getaffinity(0)
+    if not cores <= allowed:
+        raise SystemExit(
+            f"error: --cpus {text!r} names core(s) {sorted(cores - allowed)} this process may "
+            f"not use; expected a subset of {sorted(allowed)}"
+        )
+    tasks = Path("/proc/self/task")
+    threads = [int(t.name) for t in tasks.iterdir()] if tasks.is_dir() else [0]
+    for thread in threads:
+        os.sched_setaffinity(thread, cores)
+    return cores
+
+
+def split_cpus(parts: int) -> list[str] | None:
+    """This process's CPU cores cut into ``parts`` equal consecutive shares, each as a
+    ``--cpus`` value (``["0", "1"]`` for two on two cores); None where there are fewer cores
+    than parts, or no way to know them (then nothing is pinned)."""
+    import os
+
+    if not hasattr(os, "sched_getaffinity"):
+        return None
+    cores = sorted(os.sched_getaffinity(0))
+    if parts < 1 or len(cores) < parts:
+        return None
+    share = len(cores) // parts
+    return [",".join(map(str, cores[i * share : (i + 1) * share])) for i in range(parts)]

@@ -22,7 +22,9 @@ with its closing evaluation of five 750-step episodes timed apart; and what the 
 budget takes), ``reset`` (the quadruped's training segment resetting only where an
 episode ended, as shipped, beside resetting every seed on every step), ``grid``,
 ``precision`` (one program of ``--method`` per task with float32 and with bfloat16 products,
-``TrainConfig.matmul_dtype``, side by side, and the layer chain in both) and ``deploy``.
+``TrainConfig.matmul_dtype``, side by side, and the layer chain in both), ``side-by-side``
+(two runs of ``--side-tasks`` as one program on two devices, as two one-device processes each
+pinned to its own core, and as two unpinned ones) and ``deploy``.
 """
 
 from __future__ import annotations
@@ -57,6 +59,7 @@ SECTIONS = (
     "reset",
     "grid",
     "precision",
+    "side-by-side",
     "deploy",
 )
 PAPER_METHODS = "autosafe,sac,simplex,adalam,residual,lyapunov,lagrangian"
@@ -181,6 +184,7 @@ def train_point(spec: dict[str, Any]) -> dict[str, Any]:
         f"compiled in {compile_s:.1f} s on {parallel.num_devices} device(s)"
     )
     extra: dict[str, Any] = {}
+    wait_for_partners(spec)
     if split:
         times, finish = time_split_chunks(compiled, state, chunks, config.seeds * chunk)
         extra["eval_s"] = finish[spec["warm_chunks"] :]
@@ -647,8 +651,27 @@ WORKERS = {
 
 
 def run_worker(spec: dict[str, Any]) -> None:
-    """Entry point of a measurement subprocess: one JSON line on stdout."""
+    """Entry point of a measurement subprocess: one JSON line on stdout. With ``spec["cpus"]``
+    the process first pins itself to those cores (``host.pin_to_cpus``), before JAX starts."""
+    if spec.get("cpus"):
+        from autosafe_jax.host import pin_to_cpus
+
+        pin_to_cpus(spec["cpus"])
     print(json.dumps(WORKERS[spec["kind"]](spec)), flush=True)
+
+
+def wait_for_partners(spec: dict[str, Any]) -> None:
+    """With ``spec["barrier"]`` (a directory) and ``spec["parties"]``: say this worker is ready
+    and wait until that many are, so that workers run side by side time the same seconds."""
+    if not spec.get("barrier"):
+        return
+    barrier = Path(spec["barrier"])
+    (barrier / f"ready-{os.getpid()}").touch()
+    deadline = time.monotonic() + 1800
+    while len(list(barrier.glob("ready-*"))) < spec["parties"]:
+        if time.monotonic() > deadline:
+            raise RuntimeError(f"the other workers at {barrier} never became ready")
+        time.sleep(0.05)
 
 
 # ---------------------------------------------------------------- the parent
@@ -1057,6 +1080,17 @@ def add_section_options(parser: argparse.ArgumentParser) -> None:
         "panels' groups)",
     )
     parser.add_argument(
+        "--side-tasks",
+        default="quadruped,quadrotor",
+        help="tasks of the side-by-side section (default quadruped,quadrotor)",
+    )
+    parser.add_argument(
+        "--side-chunk-steps",
+        type=int,
+        default=1000,
+        help="steps per chunk in the side-by-side section (default 1000)",
+    )
+    parser.add_argument(
         "--latency-calls", type=int, default=20_000, help="timed calls per runtime (deploy)"
     )
     parser.add_argument("--worker", default=None, help=argparse.SUPPRESS)
@@ -1157,6 +1191,8 @@ def run_sections(args: argparse.Namespace) -> dict[str, Any]:
             result[key] = cartpole.get(key)
     if "precision" in sections:
         result["precision"] = precision_section(args)
+    if "side-by-side" in sections:
+        result["side-by-side"] = side_by_side_section(args)
     if "deploy" in sections:
         log("deployment: per-action latency of the exported policy on one core")
         spec = dict(kind="latency", task="cartpole", method="autosafe", calls=args.latency_calls)
@@ -1210,6 +1246,45 @@ def reset_section(args: argparse.Namespace) -> dict[str, Any]:
     if args.quick:
         spec.update(overrides=dict(episode_length=20, buffer_size=1000), rounds=1)
     return measure(spec, args.devices)
+
+
+# The layouts of the side-by-side section: two runs as one program over both host devices, or
+# as two one-device processes at once, each pinned to its own core or both free to use all.
+SIDE_BY_SIDE_LAYOUTS = ("one program, 2 devices", "two processes, pinned", "two processes, free")
+
+
+def side_by_side_section(args: argparse.Namespace) -> dict[str, Any]:
+    """Per ``--side-tasks`` task, two AutoSafe runs in each of ``SIDE_BY_SIDE_LAYOUTS``: the
+    seed-steps/s of each layout (a pair of processes: the sum of theirs, timed over the same
+    chunks, ``wait_for_partners``) and each layout's ratio to the one program."""
+    import tempfile
+    from concurrent.futures import ThreadPoolExecutor
+
+    from autosafe_jax.host import split_cpus
+
+    shares = split_cpus(2)
+    if shares is None:
+        raise SystemExit("error: the side-by-side section needs at least two CPU cores")
+    out: dict[str, Any] = {}
+    for task in args.side_tasks.split(","):
+        spec = dict(kind="train", task=task, method=args.method, chunk_steps=args.side_chunk_steps)
+        spec.update(warm_chunks=1, timed_chunks=args.timed_chunks, eval_episodes=1)
+        spec.update(episode_length=50)
+        if args.quick:
+            spec.update(chunk_steps=100, timed_chunks=1, buffer_size=1000)
+        log(f"{task}: {SIDE_BY_SIDE_LAYOUTS[0]}")
+        points = {SIDE_BY_SIDE_LAYOUTS[0]: [measure(dict(spec, seeds=2), 2)]}
+        for layout, cpus in zip(SIDE_BY_SIDE_LAYOUTS[1:], (shares, [None, None]), strict=True):
+            log(f"{task}: {layout}")
+            with tempfile.TemporaryDirectory() as barrier, ThreadPoolExecutor(2) as pool:
+                pair = [dict(spec, seeds=1, cpus=c, barrier=barrier, parties=2) for c in cpus]
+                points[layout] = list(pool.map(lambda one: measure(one, 1), pair))
+        rates = {k: sum(p.get("seed_steps_per_s") or 0.0 for p in v) for k, v in points.items()}
+        one = rates[SIDE_BY_SIDE_LAYOUTS[0]]
+        ratios = {k: r / one if one else None for k, r in rates.items()}
+        log(f"{task}: " + ", ".join(f"{k} {r:.0f} seed-steps/s" for k, r in rates.items()))
+        out[task] = {"points": points, "seed_steps_per_s": rates, "against_one_program": ratios}
+    return out
 
 
 def alternated(sweeps: dict[str, list[list[str]]]) -> list[tuple[str, list[str]]]:

@@ -24,9 +24,9 @@ a variant kept in a root of its own (``seed0-no-warmup``) and not merged into ``
 
 A method without a partner leaves its seed 4 as a group of one run. Such a group trains on one
 device (``--devices 1``), and ``train`` runs it beside the plan's next one-device group, each
-sweep in its own process, the two sharing the two cores: one run alone in a two-device program
-would leave a core computing a padding copy. The pair's numbers are each run's own; its command
-run alone repeats them.
+sweep in its own process pinned to its own share of the cores (``--cpus``): one run alone in a
+two-device program would leave a core computing a padding copy. The pair's numbers are each
+run's own; its command run alone repeats them.
 
 The quadrotor's and the quadruped's Figure 4 methods that had not started when the learning
 check of bfloat16 products passed (docs/performance.md, "bfloat16 products") may train with them
@@ -447,8 +447,11 @@ def train(
 
 
 def train_side_by_side(groups: list[Group], out: Path, kept: Path) -> int:
-    """Train ``groups`` at once, each sweep in its own process, keeping each as soon as its
-    sweep ends well; the first failing sweep's exit code once all have ended, else 0."""
+    """Train ``groups`` at once, each sweep in its own process on its own share of the cores
+    (``host.split_cpus``; unpinned where there are fewer cores than sweeps), keeping each as
+    soon as its sweep ends well; the first failing sweep's exit code once all have ended,
+    else 0."""
+    from autosafe_jax.host import split_cpus
     from experiments.sweep import run_in_process, start_in_process, wait_in_process
 
     if len(groups) == 1:
@@ -456,7 +459,11 @@ def train_side_by_side(groups: list[Group], out: Path, kept: Path) -> int:
         if not code:
             keep(groups[0], out, kept)
         return code
-    running = {start_in_process(g.argv(out)): g for g in groups}
+    # Unpinned, two one-device sweeps on two cores interrupt each other's thread pools; the
+    # pinned pair was faster on both the quadrotor and the quadruped (docs/performance.md).
+    shares = split_cpus(len(groups))
+    pinned = [["--cpus", c] for c in shares] if shares else [[] for _ in groups]
+    running = {start_in_process(g.argv(out) + p): g for g, p in zip(groups, pinned, strict=True)}
     first_failure = 0
     while running:
         ended = [proc for proc in running if proc.poll() is not None]

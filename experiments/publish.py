@@ -709,6 +709,24 @@ def layout_kind(path: Path) -> str:
     return table(header + ["against the fewest runs", "Figure 4 panel at this rate, h"], rows)
 
 
+def side_by_side_kind(path: Path) -> str:
+    """``make bench``'s ``side-by-side`` section (the JSON file ``path``): per task and layout,
+    the seed-steps/s of two runs (a pair of processes: each one's and their sum) and the
+    layout's ratio to the two runs as one program."""
+    section = json.loads(path.read_text())["side-by-side"]
+    rows = []
+    for task, numbers in section.items():
+        for layout, points in numbers["points"].items():
+            each = " + ".join(f"{p['seed_steps_per_s']:.0f}" for p in points)
+            ratio = numbers["against_one_program"][layout]
+            rows.append(
+                [task, layout, each if len(points) > 1 else ""]
+                + [f"{numbers['seed_steps_per_s'][layout]:.0f}", f"{ratio:.2f}x"]
+            )
+    header = ["task", "two runs as", "each process, seed-steps/s", "seed-steps/s"]
+    return table(header + ["against one program"], rows)
+
+
 # The grid measurements the README's speed table shows, each with the same host's peak file.
 SPEED_MEASUREMENTS = (("bench.json", "bench.json"), ("grid-avx2-pairs.json", "peak-avx2.json"))
 
@@ -924,6 +942,7 @@ KINDS: dict[str, Callable[[Path], str]] = {
     "layout": layout_kind,
     "grid": grid_kind,
     "speed": speed_kind,
+    "side-by-side": side_by_side_kind,
     "precision-check": precision_check_kind,
     "mismatch": mismatch_kind,
     "safe-controller": safe_controller_kind,

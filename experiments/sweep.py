@@ -29,6 +29,7 @@ if __name__ == "__main__":
     hold_stop_signals()
 
 from autosafe_jax.config import WARMUP_ACTIONS, TrainConfig, paper_config  # noqa: E402
+from autosafe_jax.host import pin_to_cpus  # noqa: E402
 from autosafe_jax.methods import method_names  # noqa: E402
 from autosafe_jax.tasks import task_names  # noqa: E402
 
@@ -171,6 +172,14 @@ def add_output_options(parser: argparse.ArgumentParser) -> None:
         "on a GPU or TPU this is ignored",
     )
     parser.add_argument(
+        "--cpus",
+        default=None,
+        metavar="CORES",
+        help="run this sweep on these CPU cores only (e.g. 0, or 0,1, or 0-3; default: all it "
+        "may use). Numbers do not change; two sweeps side by side on one core each do not "
+        "interrupt each other's threads (make panels pins its one-device groups so)",
+    )
+    parser.add_argument(
         "--one-method-at-a-time",
         action="store_true",
         help="train each method in its own program, one after another (the default trains "
@@ -233,8 +242,8 @@ def add_cluster_options(parser: argparse.ArgumentParser) -> None:
 
 
 def check_cluster_options(args: argparse.Namespace) -> None:
-    """One-line errors for a non-positive --cluster-cpus, a negative --cluster-gpus, or either
-    given without --cluster."""
+    """One-line errors for a non-positive --cluster-cpus, a negative --cluster-gpus, either
+    given without --cluster, or --cpus with it."""
     if args.cluster_cpus <= 0:
         raise SystemExit(
             f"error: --cluster-cpus must be a positive CPU count, got {args.cluster_cpus:g}"
@@ -243,6 +252,10 @@ def check_cluster_options(args: argparse.Namespace) -> None:
         raise SystemExit(f"error: --cluster-gpus must be >= 0, got {args.cluster_gpus:g}")
     if not args.cluster and (args.cluster_cpus, args.cluster_gpus) != (2, 0):
         raise SystemExit("error: --cluster-cpus and --cluster-gpus need --cluster ADDRESS")
+    if args.cluster and args.cpus:
+        raise SystemExit(
+            "error: --cpus pins a sweep on this machine; with --cluster use --cluster-cpus"
+        )
 
 
 def sweep_config(args: argparse.Namespace, method: str) -> TrainConfig:
@@ -583,6 +596,8 @@ def main(argv: list[str] | None = None) -> int:
     methods = parse_methods(args.methods)
     configs = [sweep_config(args, method) for method in methods]  # all checked before any runs
     out = writable_root(Path(args.out))
+    if args.cpus:
+        pin_to_cpus(args.cpus)  # before JAX's runtime starts its threads
     use_cpu_devices(args.devices)
     from autosafe_jax.runner import enable_compile_cache
 

@@ -317,3 +317,44 @@ def test_the_meta_names_the_cpus_matrix_instruction_sets():
     assert matrix_flags("model name\t: x\nflags : fpu sse\n") == [] == matrix_flags("")
     meta = bench.machine_meta(bench.build_parser().parse_args(["--only", "grid"]))
     assert isinstance(meta["cpu_flags"], list) and len(meta["host_fingerprint"]) == 12
+
+
+def test_the_side_by_side_section_times_two_runs_in_each_layout_and_sums_each_pair(monkeypatch):
+    from autosafe_jax import host
+
+    specs = []
+
+    def fake(spec, devices):
+        specs.append((spec, devices))
+        rate = {None: 60.0, "0": 110.0, "1": 100.0}[spec.get("cpus")] * spec["seeds"]
+        return {"seeds": spec["seeds"], "seed_steps_per_s": rate}
+
+    monkeypatch.setattr(bench, "measure", fake)
+    monkeypatch.setattr(host, "split_cpus", lambda parts: ["0", "1"])
+    args = bench.build_parser().parse_args(["--only", "side-by-side", "--side-tasks", "quadruped"])
+    section = bench.run_sections(args)["side-by-side"]["quadruped"]
+    one, pinned, free = bench.SIDE_BY_SIDE_LAYOUTS
+    assert section["seed_steps_per_s"] == {one: 120.0, pinned: 210.0, free: 120.0}
+    assert section["against_one_program"][pinned] == pytest.approx(1.75)
+    program = [(s, d) for s, d in specs if s["seeds"] == 2]
+    assert len(program) == 1 and program[0][1] == 2 and "cpus" not in program[0][0]
+    pairs = [(s, d) for s, d in specs if s["seeds"] == 1]
+    assert sorted(str(s["cpus"]) for s, _ in pairs) == ["0", "1", "None", "None"]
+    assert {d for _, d in pairs} == {1} and all(s["parties"] == 2 for s, _ in pairs)
+    barriers = {s["cpus"] is None: s["barrier"] for s, _ in pairs}
+    assert len({s["barrier"] for s, _ in pairs}) == 2 == len(barriers)  # one barrier a pair
+
+
+def test_a_worker_waits_at_the_barrier_until_its_partner_is_ready(tmp_path):
+    import threading
+
+    spec = {"barrier": str(tmp_path), "parties": 2}
+    done = threading.Event()
+    worker = threading.Thread(target=lambda: (bench.wait_for_partners(spec), done.set()))
+    worker.start()
+    assert not done.wait(0.5)  # alone, it waits
+    (tmp_path / "ready-partner").touch()
+    assert done.wait(10)
+    worker.join()
+    assert len(list(tmp_path.glob("ready-*"))) == 2
+    bench.wait_for_partners({})  # without a barrier it returns at once

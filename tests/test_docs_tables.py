@@ -187,3 +187,21 @@ def test_the_speed_table_puts_each_machines_grid_beside_its_products_ceiling(tmp
         "| CPU (flags not recorded), 2026-12-22 | cartpole | 300 | 250 | 1.20x | 40 | 500 |",
         "| CPU (avx2+fma), 2026-12-22 | cartpole | 340 | 310 | 1.10x | 40 | 450 |",
     ]
+
+
+def test_the_side_by_side_table_shows_each_process_and_the_pairs_sum(tmp_path):
+    one, pinned = "one program, 2 devices", "two processes, pinned"
+    numbers = {
+        "points": {
+            one: [{"seed_steps_per_s": 180.0}],
+            pinned: [{"seed_steps_per_s": 110.4}, {"seed_steps_per_s": 105.2}],
+        },
+        "seed_steps_per_s": {one: 180.0, pinned: 215.6},
+        "against_one_program": {one: 1.0, pinned: 215.6 / 180.0},
+    }
+    (tmp_path / "side.json").write_text(json.dumps({"side-by-side": {"quadruped": numbers}}))
+    rows = render(tmp_path, "side.json", "side-by-side").splitlines()[2:]
+    assert rows == [
+        "| quadruped | one program, 2 devices |  | 180 | 1.00x |",
+        "| quadruped | two processes, pinned | 110 + 105 | 216 | 1.20x |",
+    ]

@@ -7,6 +7,7 @@ from pathlib import Path
 
 import pytest
 
+from autosafe_jax import host
 from experiments import panels
 from experiments import sweep as sweep_module
 from experiments.panels import PLAN, Group, group_root, group_state, run_names
@@ -368,7 +369,12 @@ class FakeSweeps:
         return code
 
     def start(self, argv: list[str]):
-        self.events.append(f"start {self.name(argv)}")
+        if "--cpus" in argv:  # the share of the cores it was pinned to; the group's own argv
+            at = argv.index("--cpus")
+            self.events.append(f"start {self.name(argv)} on {argv[at + 1]}")
+            argv = argv[:at] + argv[at + 2 :]
+        else:
+            self.events.append(f"start {self.name(argv)}")
         fake = self
 
         class Proc:
@@ -394,11 +400,13 @@ def test_one_device_groups_train_side_by_side_and_each_is_kept_when_it_ends(tmp_
     fake = FakeSweeps(out, ALONE)
     for name in ("start_in_process", "wait_in_process", "run_in_process"):
         monkeypatch.setattr(sweep_module, name, getattr(fake, name.split("_")[0]))
+    monkeypatch.setattr(host, "split_cpus", lambda parts: ["0,1", "2,3"][:parts])
     assert panels.train(ALONE, out, kept) == 0
-    # the quadruped's seed 4 is pulled forward beside the quadrotor's; the 2-run group after
+    # the quadruped's seed 4 is pulled forward beside the quadrotor's, each sweep on its own
+    # cores; the 2-run group after, unpinned
     assert fake.events == [
-        "start quadrotor/adalam",
-        "start quadruped/lyapunov",
+        "start quadrotor/adalam on 0,1",
+        "start quadruped/lyapunov on 2,3",
         "end quadrotor/adalam",
         "end quadruped/lyapunov",
         "alone quadrotor/autosafe",

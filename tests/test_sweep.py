@@ -250,3 +250,76 @@ def test_a_ctrl_c_while_the_figure_is_drawn_loses_only_the_figure(monkeypatch, c
     assert code == 130 and lines[0].startswith("sweep glucose: sac x 5 seeds done in ")
     assert "every run is finished" in lines[1]
     assert lines[1].endswith(f"python -m experiments.plot --task glucose --out {tmp_path}")
+
+
+def test_cpus_are_parsed_as_cores_and_ranges_and_bad_values_are_one_line_errors():
+    from autosafe_jax.host import parse_cpus, pin_to_cpus
+
+    assert parse_cpus("0") == {0} and parse_cpus("0, 2-3") == {0, 2, 3}
+    for bad in ("a", "1-x", "", "3-1"):
+        with pytest.raises(SystemExit, match=f"--cpus '{bad}'"):
+            parse_cpus(bad)
+    with pytest.raises(SystemExit, match=r"names core\(s\) \[4096\] this process may not use"):
+        pin_to_cpus("4096")
+
+
+def test_the_cores_split_into_equal_consecutive_shares_or_none(monkeypatch):
+    import os
+
+    from autosafe_jax.host import split_cpus
+
+    monkeypatch.setattr(os, "sched_getaffinity", lambda pid: {0, 1, 2, 3})
+    assert split_cpus(2) == ["0,1", "2,3"] and split_cpus(3) == ["0", "1", "2"]
+    assert split_cpus(1) == ["0,1,2,3"] and split_cpus(5) is None
+
+
+PINNED_THREADS = """
+import os, threading, time
+from autosafe_jax.host import pin_to_cpus
+core = min(os.sched_getaffinity(0))
+waiting = threading.Event()
+earlier = threading.Thread(target=waiting.wait)
+earlier.start()
+pin_to_cpus(str(core))
+later = threading.Thread(target=waiting.wait)
+later.start()
+seen = [os.sched_getaffinity(t.native_id) for t in (earlier, later)]
+waiting.set()
+print(seen == [{core}, {core}], os.sched_getaffinity(0) == {core})
+"""
+
+
+def test_pinning_holds_for_the_threads_a_process_had_before_and_starts_after():
+    if not hasattr(__import__("os"), "sched_setaffinity"):
+        pytest.skip("no os.sched_setaffinity (not Linux)")
+    result = subprocess.run(
+        [sys.executable, "-c", PINNED_THREADS], capture_output=True, text=True, timeout=120
+    )
+    assert result.stdout.split() == ["True", "True"], result.stderr
+
+
+def test_a_sweep_pinned_to_one_core_repeats_the_numbers_of_one_on_all(tmp_path):
+    """Paper sizes, so XLA's products are big enough to be split over threads: the pinned
+    process has one core for its thread pool, the other all of them."""
+    import os
+
+    if not hasattr(os, "sched_setaffinity"):
+        pytest.skip("no os.sched_setaffinity (not Linux)")
+    core = str(min(os.sched_getaffinity(0)))
+    args = ["--task", "cartpole", "--methods", "autosafe", "--seeds", "1", "--devices", "1"]
+    args += ["--steps", "1200", "--chunk-steps", "600", "--warmup-steps", "600", "--no-plot"]
+    rows = {}
+    for name, pinned in (("all", []), ("one", ["--cpus", core])):
+        out = tmp_path / name
+        command = [sys.executable, "-m", "experiments.sweep", *args, *pinned, "--out", str(out)]
+        result = subprocess.run(command, capture_output=True, text=True, timeout=600)
+        assert result.returncode == 0, result.stderr[-2000:]
+        lines = (out / "cartpole" / "autosafe" / "metrics.jsonl").read_text().splitlines()
+        rows[name] = [json.loads(line) for line in lines]
+    assert len(rows["all"]) == 2 and rows["all"] == rows["one"]
+    assert rows["all"][-1]["critic_loss"] != rows["all"][0]["critic_loss"]  # it learned
+
+
+def test_cpus_with_a_cluster_is_refused():
+    with pytest.raises(SystemExit, match="--cpus pins a sweep on this machine"):
+        main(["--task", "cartpole", "--cluster", "local-ray", "--cpus", "0"])
