@@ -112,7 +112,10 @@ def pin_to_cpus(text: str) -> set[int]:
     tasks = Path("/proc/self/task")
     threads = [int(t.name) for t in tasks.iterdir()] if tasks.is_dir() else [0]
     for thread in threads:
-        os.sched_setaffinity(thread, cores)
+        try:
+            os.sched_setaffinity(thread, cores)
+        except ProcessLookupError:  # the thread ended since it was listed
+            continue
     return cores
 
 
