@@ -1256,7 +1256,8 @@ SIDE_BY_SIDE_LAYOUTS = ("one program, 2 devices", "two processes, pinned", "two 
 def side_by_side_section(args: argparse.Namespace) -> dict[str, Any]:
     """Per ``--side-tasks`` task, two AutoSafe runs in each of ``SIDE_BY_SIDE_LAYOUTS``: the
     seed-steps/s of each layout (a pair of processes: the sum of theirs, timed over the same
-    chunks, ``wait_for_partners``) and each layout's ratio to the one program."""
+    chunks, ``wait_for_partners``) and each layout's ratio to the one program; nothing with
+    fewer than two cores."""
     import tempfile
     from concurrent.futures import ThreadPoolExecutor
 
@@ -1264,7 +1265,8 @@ def side_by_side_section(args: argparse.Namespace) -> dict[str, Any]:
 
     shares = split_cpus(2)
     if shares is None:
-        raise SystemExit("error: the side-by-side section needs at least two CPU cores")
+        log("side-by-side: left out, this process has fewer than two CPU cores")
+        return {}
     out: dict[str, Any] = {}
     for task in args.side_tasks.split(","):
         spec = dict(kind="train", task=task, method=args.method, chunk_steps=args.side_chunk_steps)

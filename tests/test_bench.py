@@ -358,3 +358,13 @@ def test_a_worker_waits_at_the_barrier_until_its_partner_is_ready(tmp_path):
     worker.join()
     assert len(list(tmp_path.glob("ready-*"))) == 2
     bench.wait_for_partners({})  # without a barrier it returns at once
+
+
+def test_the_side_by_side_section_is_left_out_with_fewer_than_two_cores(monkeypatch, capsys):
+    from autosafe_jax import host
+
+    monkeypatch.setattr(host, "split_cpus", lambda parts: None)
+    monkeypatch.setattr(bench, "measure", lambda spec, devices: pytest.fail("measured"))
+    args = bench.build_parser().parse_args(["--only", "side-by-side"])
+    assert bench.run_sections(args)["side-by-side"] == {}
+    assert "fewer than two CPU cores" in capsys.readouterr().err
