@@ -1144,7 +1144,24 @@ def run_sections(args: argparse.Namespace) -> dict[str, Any]:
     if unknown:
         raise SystemExit(f"error: unknown section(s) {unknown}; valid: {', '.join(SECTIONS)}")
     tasks = args.tasks.split(",") if args.tasks else registered_tasks()
-    scale_task, buffers = scaling_setup(args, tasks)
+    scaling = scaling_setup(args, tasks)  # a bad --scale-task fails before anything is measured
+    result: dict[str, Any] = {"meta": machine_meta(args)}
+    result.update(update_sections(args, sections))
+    result.update(training_sections(args, sections, tasks, scaling))
+    result.update(program_sections(args, sections))
+    return result
+
+
+def training_sections(
+    args: argparse.Namespace,
+    sections: list[str],
+    tasks: list[str],
+    scaling: tuple[str, list[int]],
+) -> dict[str, Any]:
+    """The sections made of training points (``train_point`` in a worker, each point measured
+    once however many sections ask for it): ``headline``, ``scaling`` (its task and buffers:
+    ``scaling``, from ``scaling_setup``), ``tasks`` (``tasks``) and ``quadruped``."""
+    scale_task, buffers = scaling
     base = dict(
         kind="train",
         task="cartpole",
@@ -1153,7 +1170,6 @@ def run_sections(args: argparse.Namespace) -> dict[str, Any]:
         warm_chunks=args.warm_chunks,
         timed_chunks=args.timed_chunks,
     )
-    result: dict[str, Any] = {"meta": machine_meta(args)}
     cache: dict[str, dict] = {}
 
     def train(
@@ -1166,38 +1182,46 @@ def run_sections(args: argparse.Namespace) -> dict[str, Any]:
             cache[tag] = measure(spec, args.devices)
         return cache[tag]
 
-    result.update(update_sections(args, sections))
+    out: dict[str, Any] = {}
     cartpole_buffer = 1000 if args.quick else None
     if "headline" in sections:
-        result["headline"] = [train(s, cartpole_buffer) for s in parse_ints(args.seeds)]
+        out["headline"] = [train(s, cartpole_buffer) for s in parse_ints(args.seeds)]
     if "scaling" in sections:
         seeds = parse_ints(args.scale_seeds)
-        result["scaling"] = [
+        out["scaling"] = [
             train(s, b, scale_task, **dtype_options(d))
             for d in scale_dtypes(args)
             for b in buffers
             for s in seeds
         ]
     if "tasks" in sections:
-        result["tasks"] = [train(1, 1000 if args.quick else None, task) for task in tasks]
+        out["tasks"] = [train(1, 1000 if args.quick else None, task) for task in tasks]
     if "quadruped" in sections:
-        result["quadruped"] = quadruped_section(args, train)
+        out["quadruped"] = quadruped_section(args, train)
+    return out
+
+
+def program_sections(args: argparse.Namespace, sections: list[str]) -> dict[str, Any]:
+    """The sections with programs or workers of their own: ``reset``, ``grid`` (with the issue
+    keys of its cart-pole comparison at the top level), ``precision``, ``side-by-side`` and
+    ``deploy``."""
+    out: dict[str, Any] = {}
     if "reset" in sections:
-        result["reset"] = reset_section(args)
+        out["reset"] = reset_section(args)
     if "grid" in sections:
-        result["grid"] = grid_section(args)
-        cartpole = result["grid"].get("cartpole", {})
+        out["grid"] = grid_section(args)
+        cartpole = out["grid"].get("cartpole", {})
         for key in ("grid_seed_steps_per_s", "single_seed_steps_per_s", "grid_speedup"):
-            result[key] = cartpole.get(key)
+            out[key] = cartpole.get(key)
     if "precision" in sections:
-        result["precision"] = precision_section(args)
+        out["precision"] = precision_section(args)
     if "side-by-side" in sections:
-        result["side-by-side"] = side_by_side_section(args)
+        out["side-by-side"] = side_by_side_section(args)
     if "deploy" in sections:
         log("deployment: per-action latency of the exported policy on one core")
         spec = dict(kind="latency", task="cartpole", method="autosafe", calls=args.latency_calls)
-        result["deploy"] = measure(spec, 1)
-    return result
+        out["deploy"] = measure(spec, 1)
+    return out
 
 
 def update_sections(args: argparse.Namespace, sections: list[str]) -> dict[str, Any]:
