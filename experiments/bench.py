@@ -283,13 +283,21 @@ def sweep_rate(rows: list[dict[str, Any]]) -> float | None:
 def grid_comparison(points: dict[str, list[dict[str, Any]]]) -> dict[str, Any]:
     """Seed-steps/s of a whole sweep both ways (``sweep_rate``) and their ratio."""
     grid, single = sweep_rate(points["grid"]), sweep_rate(points["single"])
-    return {
+    out = {
         "grid_seed_steps_per_s": grid,
         "single_seed_steps_per_s": single,
         "grid_speedup": grid / single if grid and single else None,
         "grid_compile_s": sum(r.get("compile_s", 0.0) for r in points["grid"]),
         "programs": points,
     }
+    for mode in [m for m in points if m not in ("grid", "single")]:
+        rate = sweep_rate(points[mode])
+        out.setdefault("by_dtype", {})[modes_dtype(mode)] = {
+            "grid_seed_steps_per_s": rate,
+            "grid_speedup": rate / single if rate and single else None,
+            "grid_compile_s": sum(r.get("compile_s", 0.0) for r in points[mode]),
+        }
+    return out
 
 
 def env_step_point(spec: dict[str, Any]) -> dict[str, Any]:
@@ -431,7 +439,8 @@ def update_scan(
 
 def flops_point(spec: dict[str, Any]) -> dict[str, Any]:
     """XLA's FLOP count of exactly one ``trainer.agent.update`` on one batch; the update alone
-    timed in a ``lax.scan`` of ``update_reps`` steps on a fixed batch."""
+    timed in a ``lax.scan`` of ``update_reps`` steps on a fixed batch; and the count of one
+    update of each of ``spec["methods"]`` on each of ``spec["count_tasks"]``."""
     import jax
     import jax.numpy as jnp
 
@@ -451,9 +460,30 @@ def flops_point(spec: dict[str, Any]) -> dict[str, Any]:
         "update_flops": cost.get("flops"),
         "analytic_matmul_flops": analytic_update_flops(obs, act, config.hidden, config.batch_size),
         "update_only_per_s": spec["update_reps"] / best,
+        "method_update_flops": {
+            task: {m: method_update_flops(task, m) for m in spec["methods"]}
+            for task in spec["count_tasks"]
+        },
         "jax_version": jax.__version__,
         "dtype": str(jnp.float32.dtype),
     }
+
+
+def method_update_flops(task: str, method: str) -> float | None:
+    """XLA's FLOP count of one ``method`` update on ``task`` at its paper sizes, compiled on a
+    batch of the initial buffer (counted, not run). SAC-Lagrangian's cost critics make its
+    update dearer than the others'."""
+    import jax
+
+    from autosafe_jax.config import paper_config
+    from autosafe_jax.train import make_train
+
+    config = paper_config(task, method, seeds=1, buffer_size=1000)
+    trainer = make_train(config)
+    state = trainer.init(jax.random.PRNGKey(0))
+    batch = jax.tree.map(lambda leaf: leaf[: config.batch_size], state.buffer.data)
+    update = jax.jit(trainer.agent.update).lower(state.agent, batch, jax.random.PRNGKey(1))
+    return cost_stats(update.compile()).get("flops")
 
 
 def _timed(fn: Any) -> float:
@@ -833,6 +863,9 @@ def report(result: dict[str, Any]) -> str:
             f"{flops['analytic_matmul_flops'] / 1e6:.0f} MFLOP matmuls by hand; "
             f"update alone {flops['update_only_per_s']:.0f}/s on 1 device"
         )
+        for task, by_method in (flops.get("method_update_flops") or {}).items():
+            counts = ", ".join(f"{m} {f / 1e6:.0f}" for m, f in by_method.items() if f)
+            parts.append(f"one {task} update per method, MFLOP (XLA): {counts}")
     if peak and "error" not in peak:
         for d, v in peak["by_devices"].items():
             chain = ", ".join(f"{g:.1f} ({r}/device)" for r, g in v.get("chain_gflops", {}).items())
@@ -878,8 +911,8 @@ def grid_report(section: dict[str, Any]) -> str:
     """The grid-vs-single rows: each program's seed-steps/s, the sweeps' rates and ratio."""
     rows = []
     for task, numbers in section.items():
-        for mode in ("grid", "single"):
-            for point in numbers["programs"][mode]:
+        for mode, points in numbers["programs"].items():
+            for point in points:
                 rows.append(
                     [
                         task,
@@ -901,6 +934,9 @@ def grid_report(section: dict[str, Any]) -> str:
             ]
         )
         rows.append([task, "single sweep", "all", "", "", numbers["single_seed_steps_per_s"]])
+        for dtype, other in numbers.get("by_dtype", {}).items():
+            rate, compile_s = other["grid_seed_steps_per_s"], other["grid_compile_s"]
+            rows.append([task, f"grid-{dtype} sweep", "all", "", compile_s, rate])
     lines = [
         "\ngrid vs one method at a time:",
         format_table(["task", "mode", "program", "runs", "compile s", "seed-steps/s"], rows),
@@ -908,6 +944,10 @@ def grid_report(section: dict[str, Any]) -> str:
     for task, numbers in section.items():
         speedup = numbers["grid_speedup"]
         lines.append(f"{task}: grid_speedup {speedup:.2f}x" if speedup else f"{task}: failed")
+        for dtype, other in numbers.get("by_dtype", {}).items():
+            ratio = other["grid_speedup"]
+            shown = f"{ratio:.2f}x" if ratio else "failed"
+            lines.append(f"{task}: grid in {dtype} against float32 one at a time: {shown}")
         if "panel_hours" in numbers:
             lines.append(
                 f"{task}: Figure-4 panel at the grid's rate: {numbers['panel_hours']:.1f} h"
@@ -1068,6 +1108,12 @@ def add_section_options(parser: argparse.ArgumentParser) -> None:
         "--grid-seeds", type=int, default=5, help="seeds per method in the grid section"
     )
     parser.add_argument(
+        "--grid-dtypes",
+        default="float32",
+        help="products of the grid section's grid sweeps (default float32; float32,bfloat16 "
+        "also times the grid in bfloat16 against the same float32 one-at-a-time sweep)",
+    )
+    parser.add_argument(
         "--precision-tasks",
         default="cartpole,quadrotor",
         help="tasks of the float32-vs-bfloat16 section (default cartpole,quadrotor)",
@@ -1145,6 +1191,7 @@ def run_sections(args: argparse.Namespace) -> dict[str, Any]:
         raise SystemExit(f"error: unknown section(s) {unknown}; valid: {', '.join(SECTIONS)}")
     tasks = args.tasks.split(",") if args.tasks else registered_tasks()
     scaling = scaling_setup(args, tasks)  # a bad --scale-task fails before anything is measured
+    grid_modes(args.grid_dtypes)  # so does a bad --grid-dtypes
     result: dict[str, Any] = {"meta": machine_meta(args)}
     result.update(update_sections(args, sections))
     result.update(training_sections(args, sections, tasks, scaling))
@@ -1231,7 +1278,9 @@ def update_sections(args: argparse.Namespace, sections: list[str]) -> dict[str, 
     if "flops" in sections:
         log("FLOPs of one update (XLA cost analysis)")
         spec = dict(kind="flops", task="cartpole", method=args.method)
-        out["flops"] = measure(dict(spec, update_reps=args.update_reps), 1)
+        spec.update(update_reps=args.update_reps, methods=args.grid_methods.split(","))
+        spec.update(count_tasks=args.grid_tasks.split(","))
+        out["flops"] = measure(spec, 1)
     if "peak" in sections:
         log("matmul peak at the update's shapes")
         spec = dict(kind="peak", matmul_reps=args.matmul_reps, chain_reps=args.chain_reps)
@@ -1324,17 +1373,40 @@ def alternated(sweeps: dict[str, list[list[str]]]) -> list[tuple[str, list[str]]
     return order
 
 
+def grid_modes(dtypes: str) -> dict[str, str]:
+    """The grid section's sweeps and their products: ``grid`` and ``single`` in float32, and
+    ``grid-<dtype>`` for each other dtype of the comma-separated ``dtypes``, e.g.
+    ``{"grid": "float32", "single": "float32", "grid-bfloat16": "bfloat16"}``."""
+    from autosafe_jax.config import MATMUL_DTYPES
+
+    names = [d for d in dtypes.split(",") if d]
+    bad = [d for d in names if d not in MATMUL_DTYPES]
+    if bad or "float32" not in names:
+        raise SystemExit(
+            f"error: --grid-dtypes {dtypes!r}: expected float32 and any of "
+            f"{', '.join(MATMUL_DTYPES)}, comma-separated"
+        )
+    extra = {f"grid-{d}": d for d in names if d != "float32"}
+    return {"grid": "float32", "single": "float32", **extra}
+
+
+def modes_dtype(mode: str) -> str:
+    """The products of a ``grid_modes`` sweep: ``grid-bfloat16`` -> ``bfloat16``."""
+    return mode.removeprefix("grid-") if mode.startswith("grid-") else "float32"
+
+
 def grid_section(args: argparse.Namespace) -> dict[str, Any]:
     """Per task, the same sweep (``--grid-methods`` x ``--grid-seeds``) as the grid's programs
     and one method at a time, side by side in this run, their programs measured in turn
     (``alternated``); for the quadrotor also the hours its Figure-4 panel takes at the grid's
     rate."""
     methods = args.grid_methods.split(",")
+    modes = grid_modes(args.grid_dtypes)
     out: dict[str, Any] = {}
     for task in args.grid_tasks.split(","):
-        points: dict[str, list[dict[str, Any]]] = {"grid": [], "single": []}
+        points: dict[str, list[dict[str, Any]]] = {mode: [] for mode in modes}
         sweeps = {
-            mode: sweep_programs(task, methods, mode == "grid", args.grid_seeds, args.devices)
+            mode: sweep_programs(task, methods, mode != "single", args.grid_seeds, args.devices)
             for mode in points
         }
         for mode, program in alternated(sweeps):
@@ -1348,6 +1420,7 @@ def grid_section(args: argparse.Namespace) -> dict[str, Any]:
                 warm_chunks=args.warm_chunks,
                 timed_chunks=1 if args.quick else args.timed_chunks,
                 buffer_size=1000 if args.quick else None,
+                matmul_dtype=modes[mode],
             )
             points[mode].append(measure(spec, args.devices))
         out[task] = grid_comparison(points)

@@ -33,6 +33,7 @@ import re
 import sys
 from collections.abc import Callable
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
@@ -661,6 +662,14 @@ def precision_kind(root: Path) -> str:
     return table(header + ["layer chain GFLOP/s", "Figure 4 panel at this rate, h"], rows)
 
 
+def sweep_rate_of(numbers: dict[str, Any], mode: str) -> float:
+    """The whole-sweep seed-steps/s of ``mode`` (``grid``, ``single`` or ``grid-<dtype>``) in
+    one task's grid section."""
+    if mode.startswith("grid-"):
+        return numbers["by_dtype"][mode.removeprefix("grid-")]["grid_seed_steps_per_s"]
+    return numbers[f"{mode}_seed_steps_per_s"]
+
+
 def grid_kind(path: Path) -> str:
     """The grid against one method at a time (``make bench``'s ``grid`` section of the JSON
     file ``path``): per task, each program of both sweeps with its runs (padded on the
@@ -669,7 +678,8 @@ def grid_kind(path: Path) -> str:
     section = json.loads(path.read_text())["grid"]
     rows = []
     for task, numbers in section.items():
-        modes = (("grid", "grid"), ("single", "one method at a time"))
+        modes = [("grid", "grid"), ("single", "one method at a time")]
+        modes += [(f"grid-{d}", f"grid, {d} products") for d in numbers.get("by_dtype", {})]
         for mode, how in modes:
             for point in numbers["programs"][mode]:
                 names = " + ".join(LABELS.get(m, m) for m in point["methods"])
@@ -677,11 +687,14 @@ def grid_kind(path: Path) -> str:
                 timing = [f"{point['compile_s']:.1f}", f"{point['seed_steps_per_s']:.0f}"]
                 rows.append([task, how, names, runs, *timing])
         for mode, how in modes:
-            rate = numbers[f"{mode}_seed_steps_per_s"]
             compile_s = sum(point["compile_s"] for point in numbers["programs"][mode])
+            rate = sweep_rate_of(numbers, mode)
             rows.append([task, how, "**whole sweep**", "", f"{compile_s:.1f}", f"**{rate:.0f}**"])
         ratio = f"**{numbers['grid_speedup']:.2f}x**"
         rows.append([task, "grid / one at a time", "", "", "", ratio])
+        for dtype, other in numbers.get("by_dtype", {}).items():
+            ratio = f"**{other['grid_speedup']:.2f}x**"
+            rows.append([task, f"grid in {dtype} / one at a time", "", "", "", ratio])
     header = ["task", "sweep", "program", "runs (padded)", "compile (s)", "seed-steps/s"]
     return table(header, rows)
 
@@ -729,13 +742,58 @@ def side_by_side_kind(path: Path) -> str:
 
 # The grid measurements the README's speed table shows, each with the same host's peak file.
 SPEED_MEASUREMENTS = (("bench.json", "bench.json"), ("grid-avx2-pairs.json", "peak-avx2.json"))
+# XLA's count of each method's update per task, for the measurements whose peak file predates
+# the per-method count: a count depends on the jax version and the shapes, not on the host.
+METHOD_FLOPS = "method-flops.json"
+
+
+def method_flops(root: Path, flops: dict[str, Any]) -> dict[str, dict[str, float]]:
+    """Per task and method, XLA's FLOPs of one update: from a peak file's ``flops`` section,
+    or else from ``METHOD_FLOPS`` under ``root``, which must count under the same jax version
+    and give the same count for the section's own update (else a one-line error)."""
+    if flops.get("method_update_flops"):
+        return flops["method_update_flops"]
+    counts = json.loads((root / METHOD_FLOPS).read_text())["flops"]
+    own = counts["method_update_flops"][flops["task"]][flops["method"]]
+    if counts["jax_version"] != flops["jax_version"] or own != flops["update_flops"]:
+        raise SystemExit(
+            f"{root / METHOD_FLOPS}: counts {flops['task']}/{flops['method']} as {own:.0f} "
+            f"FLOPs under jax {counts['jax_version']}; expected {flops['update_flops']:.0f} "
+            f"under jax {flops['jax_version']}, as its peak file does"
+        )
+    return counts["method_update_flops"]
+
+
+def sweep_flops(counts: dict[str, float], programs: list[dict[str, Any]]) -> float:
+    """The mean FLOPs of one update over the runs of a sweep's ``programs`` (each with its
+    ``methods`` and ``runs``, the runs split evenly between the methods)."""
+    weighted = [(counts[m], p["runs"] / len(p["methods"])) for p in programs for m in p["methods"]]
+    return sum(f * n for f, n in weighted) / sum(n for _, n in weighted)
+
+
+def speed_rows(machine: str, task: str, numbers: dict[str, Any], ceiling: str) -> list[list]:
+    """The speed table's rows of one task's grid section: the float32 grid against one method
+    at a time, then the grid in each other product dtype against the same float32 sweep."""
+    single = f"{numbers['single_seed_steps_per_s']:.0f}"
+    rows = [
+        [machine, task, "float32", f"{numbers['grid_seed_steps_per_s']:.0f}", single]
+        + [f"{numbers['grid_speedup']:.2f}x", f"{numbers['grid_compile_s']:.0f}", ceiling]
+    ]
+    for dtype, other in numbers.get("by_dtype", {}).items():
+        rows.append(
+            [machine, task, dtype, f"{other['grid_seed_steps_per_s']:.0f}", single]
+            + [f"{other['grid_speedup']:.2f}x", f"{other['grid_compile_s']:.0f}", ""]
+        )
+    return rows
 
 
 def speed_kind(root: Path) -> str:
     """The README's speed at a glance, from the ``SPEED_MEASUREMENTS`` files under ``root``:
-    per measurement and task, the machine, the whole sweep's seed-steps/s as the grid and one
-    method at a time (both measured in one run), their ratio, the grid's compile seconds, and
-    the products' ceiling on all devices (``products_ceiling``) from the peak file."""
+    per measurement and task, the machine, the whole sweep's seed-steps/s as the grid (per
+    product dtype measured) and one method at a time in float32 (measured in the same run),
+    their ratio, the grid's compile seconds, and the ceiling XLA's float32 products put on the
+    sweep (``products_ceiling`` at the peak file's mix on all devices, for the sweep's mean
+    update, ``sweep_flops``)."""
     rows = []
     for grid_file, peak_file in SPEED_MEASUREMENTS:
         data, peak = (json.loads((root / f).read_text()) for f in (grid_file, peak_file))
@@ -743,18 +801,15 @@ def speed_kind(root: Path) -> str:
         flags = "+".join(meta.get("cpu_flags") or []) or "flags not recorded"
         machine = f"{meta['cpu']} ({flags}), {meta['when'][:10]}"
         devices = max(peak["peak"]["by_devices"], key=int)
-        ceiling = products_ceiling(
-            peak["peak"]["by_devices"][devices]["mix_gflops"], peak["flops"]["update_flops"]
-        )
-        for task, n in data["grid"].items():
-            rows.append(
-                [machine, task, f"{n['grid_seed_steps_per_s']:.0f}"]
-                + [f"{n['single_seed_steps_per_s']:.0f}", f"{n['grid_speedup']:.2f}x"]
-                + [f"{n['grid_compile_s']:.0f}", f"{ceiling:.0f}"]
-            )
-    header = ["machine (2 cores)", "task", "grid, seed-steps/s", "one method at a time"]
-    header += ["grid / one at a time", "grid compile, s", "ceiling set by XLA's products"]
-    return table(header, rows)
+        mix = peak["peak"]["by_devices"][devices]["mix_gflops"]
+        counts = method_flops(root, peak["flops"])
+        for task, numbers in data["grid"].items():
+            flops = sweep_flops(counts[task], numbers["programs"]["grid"])
+            ceiling = f"{products_ceiling(mix, flops):.0f}"
+            rows += speed_rows(machine, task, numbers, ceiling)
+    header = ["machine (2 cores)", "task", "grid's products", "grid, seed-steps/s"]
+    header += ["one method at a time (float32)", "grid / one at a time", "grid compile, s"]
+    return table(header + ["ceiling set by XLA's float32 products"], rows)
 
 
 def within(value: float, values: list[float]) -> str:

@@ -171,6 +171,60 @@ def test_grid_programs_and_the_sweep_rate_both_ways():
     assert failed["grid_speedup"] is None
 
 
+def test_the_grid_in_another_dtype_is_compared_with_the_same_float32_sweep(tmp_path, monkeypatch):
+    """``--grid-dtypes float32,bfloat16``: the grid's programs are measured a second time with
+    bfloat16 products, in turn with the others, and its whole-sweep rate is divided by the
+    float32 one-at-a-time sweep's; the issue's keys stay the float32 grid's. A list without
+    float32, or with an unknown dtype, is refused before anything is measured."""
+    assert bench.grid_modes("float32,bfloat16") == {
+        "grid": "float32",
+        "single": "float32",
+        "grid-bfloat16": "bfloat16",
+    }
+    for bad in ("bfloat16", "float32,float16"):
+        with pytest.raises(SystemExit, match=f"--grid-dtypes '{bad}': expected float32"):
+            bench.grid_modes(bad)
+    specs = []
+
+    def fake(spec, devices):
+        specs.append(spec)
+        grid = len(spec["methods"]) > 1
+        seconds = {"float32": 2.0, "bfloat16": 1.6}[spec["matmul_dtype"]] if grid else 1.5
+        runs = len(spec["methods"]) * spec["seeds"]
+        return {**spec, "runs": runs, "chunk_s": [seconds], "compile_s": 3.0}
+
+    monkeypatch.setattr(bench, "measure", fake)
+    out = tmp_path / "bench.json"
+    bench.main(
+        ["--quick", "--only", "grid", "--grid-dtypes", "float32,bfloat16", "--out", str(out)]
+    )
+    assert [(s["methods"], s["matmul_dtype"]) for s in specs] == [
+        (["autosafe", "sac"], "float32"),
+        (["autosafe"], "float32"),
+        (["autosafe", "sac"], "bfloat16"),
+        (["sac"], "float32"),
+    ]
+    result = json.loads(out.read_text())
+    assert result["grid_speedup"] == pytest.approx(1.5)
+    other = result["grid"]["cartpole"]["by_dtype"]["bfloat16"]
+    assert other["grid_speedup"] == pytest.approx(1.5 * 2.0 / 1.6)
+    assert other["grid_seed_steps_per_s"] == pytest.approx(4 * 100 / 1.6)
+    with pytest.raises(SystemExit, match="--grid-dtypes"):
+        bench.main(["--quick", "--only", "grid", "--grid-dtypes", "bf16", "--out", str(out)])
+    assert len(specs) == 4
+
+
+def test_the_cost_critics_make_sac_lagrangians_update_dearer_by_xlas_count():
+    """The per-method count: SAC-Lagrangian's twin cost critics (a target, a loss and the
+    actor's gradient through them) add most of the reward critics' work again, where AutoSafe's
+    blend adds almost nothing to SAC's; AutoSafe's count is the one the flops section times."""
+    autosafe = bench.method_update_flops("cartpole", "autosafe")
+    sac = bench.method_update_flops("cartpole", "sac")
+    lagrangian = bench.method_update_flops("cartpole", "lagrangian")
+    assert 1.0 <= autosafe / sac < 1.01
+    assert 1.5 < lagrangian / sac < 2.0
+
+
 def test_the_two_sweeps_programs_are_measured_in_turn():
     """grid, single, grid, single, ..., then the longer sweep's rest: a machine slowing down
     midway (it did, by a quarter, in a run that measured all grid programs first) then weighs

@@ -164,29 +164,51 @@ def test_the_peak_table_gives_the_products_ceiling_only_where_the_update_flops_a
 
 
 def test_the_speed_table_puts_each_machines_grid_beside_its_products_ceiling(tmp_path):
-    def grid(rate, single, flags):
+    def grid(rate, single, flags, bfloat16=None):
+        programs = [{"methods": ["autosafe", "sac"], "runs": 10}, {"methods": ["lag"], "runs": 5}]
         numbers = {"grid_seed_steps_per_s": rate, "single_seed_steps_per_s": single}
         numbers.update(grid_speedup=rate / single, grid_compile_s=40.2)
+        numbers["programs"] = {"grid": programs}
+        if bfloat16:
+            speedup = bfloat16 / single
+            numbers["by_dtype"] = {"bfloat16": dict(grid_seed_steps_per_s=bfloat16)}
+            numbers["by_dtype"]["bfloat16"].update(grid_speedup=speedup, grid_compile_s=50.0)
         meta = {"cpu": "CPU", "when": "2026-12-22T08:00:00+00:00", **flags}
         return {"meta": meta, "grid": {"cartpole": numbers}}
 
-    def peak(mix_two_devices):
+    counts = {"cartpole": {"autosafe": 2e8, "sac": 2e8, "lag": 5e8}}
+    own = {"task": "cartpole", "method": "autosafe", "update_flops": 2e8, "jax_version": "0.9.2"}
+
+    def peak(mix_two_devices, with_counts):
         by_devices = {"1": {"mix_gflops": 1.0}, "2": {"mix_gflops": mix_two_devices}}
-        return {"peak": {"by_devices": by_devices}, "flops": {"update_flops": 2e8}}
+        flops = {**own, "method_update_flops": counts} if with_counts else dict(own)
+        return {"peak": {"by_devices": by_devices}, "flops": flops}
 
     files = {
-        "bench.json": {**grid(300.0, 250.0, {}), **peak(100.0)},
+        "bench.json": {
+            **grid(300.0, 250.0, {"cpu_flags": ["avx512f"]}, bfloat16=420.0),
+            **peak(100.0, True),
+        },
         "grid-avx2-pairs.json": grid(340.0, 310.0, {"cpu_flags": ["avx2", "fma"]}),
-        "peak-avx2.json": peak(90.0),
+        "peak-avx2.json": peak(90.0, False),  # its counts come from method-flops.json
+        "method-flops.json": {"flops": {**own, "method_update_flops": counts}},
     }
     for name, data in files.items():
         (tmp_path / name).write_text(json.dumps(data))
     rows = render(tmp_path, "", "speed").splitlines()[2:]
-    # The ceiling is the two-device mix over one update's FLOPs: 1e11 / 2e8 = 500 seed-steps/s.
+    # The ceiling is the two-device mix over the sweep's mean update: 5 runs of each of autosafe
+    # and sac at 2e8 FLOPs and 5 of lag at 5e8 average 3e8, so 1e11 / 3e8 = 333 seed-steps/s.
     assert rows == [
-        "| CPU (flags not recorded), 2026-12-22 | cartpole | 300 | 250 | 1.20x | 40 | 500 |",
-        "| CPU (avx2+fma), 2026-12-22 | cartpole | 340 | 310 | 1.10x | 40 | 450 |",
+        "| CPU (avx512f), 2026-12-22 | cartpole | float32 | 300 | 250 | 1.20x | 40 | 333 |",
+        "| CPU (avx512f), 2026-12-22 | cartpole | bfloat16 | 420 | 250 | 1.68x | 50 |  |",
+        "| CPU (avx2+fma), 2026-12-22 | cartpole | float32 | 340 | 310 | 1.10x | 40 | 300 |",
     ]
+
+    # Counts made under another jax, or that disagree with the peak file's own, are refused.
+    files["method-flops.json"]["flops"]["jax_version"] = "0.4.0"
+    (tmp_path / "method-flops.json").write_text(json.dumps(files["method-flops.json"]))
+    with pytest.raises(SystemExit, match=r"method-flops.json: counts cartpole/autosafe as 2000"):
+        render(tmp_path, "", "speed")
 
 
 def test_the_side_by_side_table_shows_each_process_and_the_pairs_sum(tmp_path):
