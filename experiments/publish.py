@@ -741,7 +741,11 @@ def side_by_side_kind(path: Path) -> str:
 
 
 # The grid measurements the README's speed table shows, each with the same host's peak file.
-SPEED_MEASUREMENTS = (("bench.json", "bench.json"), ("grid-avx2-pairs.json", "peak-avx2.json"))
+SPEED_MEASUREMENTS = (
+    ("bench.json", "bench.json"),
+    ("grid-avx2-pairs.json", "peak-avx2.json"),
+    ("grid-avx512.json", "grid-avx512.json"),
+)
 # XLA's count of each method's update per task, for the measurements whose peak file predates
 # the per-method count: a count depends on the jax version and the shapes, not on the host.
 METHOD_FLOPS = "method-flops.json"
@@ -792,16 +796,15 @@ def speed_kind(root: Path) -> str:
     per measurement and task, the machine, the whole sweep's seed-steps/s as the grid (per
     product dtype measured) and one method at a time in float32 (measured in the same run),
     their ratio, the grid's compile seconds, and the ceiling XLA's float32 products put on the
-    sweep (``products_ceiling`` at the peak file's mix on all devices, for the sweep's mean
-    update, ``sweep_flops``)."""
+    sweep (``products_ceiling`` at the peak file's fastest mix, on however many devices it was
+    measured, for the sweep's mean update, ``sweep_flops``)."""
     rows = []
     for grid_file, peak_file in SPEED_MEASUREMENTS:
         data, peak = (json.loads((root / f).read_text()) for f in (grid_file, peak_file))
         meta = data["meta"]
         flags = "+".join(meta.get("cpu_flags") or []) or "flags not recorded"
         machine = f"{meta['cpu']} ({flags}), {meta['when'][:10]}"
-        devices = max(peak["peak"]["by_devices"], key=int)
-        mix = peak["peak"]["by_devices"][devices]["mix_gflops"]
+        mix = max(v["mix_gflops"] for v in peak["peak"]["by_devices"].values())
         counts = method_flops(root, peak["flops"])
         for task, numbers in data["grid"].items():
             flops = sweep_flops(counts[task], numbers["programs"]["grid"])

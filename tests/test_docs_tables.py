@@ -163,7 +163,12 @@ def test_the_peak_table_gives_the_products_ceiling_only_where_the_update_flops_a
     assert "ran at the mix" not in rows[0] and rows[3] == "| 2 | 120 | 110 |"
 
 
-def test_the_speed_table_puts_each_machines_grid_beside_its_products_ceiling(tmp_path):
+def test_the_speed_table_puts_each_machines_grid_beside_its_products_ceiling(tmp_path, monkeypatch):
+    import experiments.publish as publish
+
+    pairs = (("bench.json", "bench.json"), ("grid-avx2-pairs.json", "peak-avx2.json"))
+    monkeypatch.setattr(publish, "SPEED_MEASUREMENTS", pairs)
+
     def grid(rate, single, flags, bfloat16=None):
         programs = [{"methods": ["autosafe", "sac"], "runs": 10}, {"methods": ["lag"], "runs": 5}]
         numbers = {"grid_seed_steps_per_s": rate, "single_seed_steps_per_s": single}
@@ -180,7 +185,7 @@ def test_the_speed_table_puts_each_machines_grid_beside_its_products_ceiling(tmp
     own = {"task": "cartpole", "method": "autosafe", "update_flops": 2e8, "jax_version": "0.9.2"}
 
     def peak(mix_two_devices, with_counts):
-        by_devices = {"1": {"mix_gflops": 1.0}, "2": {"mix_gflops": mix_two_devices}}
+        by_devices = {"1": {"mix_gflops": 60.0}, "2": {"mix_gflops": mix_two_devices}}
         flops = {**own, "method_update_flops": counts} if with_counts else dict(own)
         return {"peak": {"by_devices": by_devices}, "flops": flops}
 
@@ -190,18 +195,20 @@ def test_the_speed_table_puts_each_machines_grid_beside_its_products_ceiling(tmp
             **peak(100.0, True),
         },
         "grid-avx2-pairs.json": grid(340.0, 310.0, {"cpu_flags": ["avx2", "fma"]}),
-        "peak-avx2.json": peak(90.0, False),  # its counts come from method-flops.json
+        "peak-avx2.json": peak(45.0, False),  # its counts come from method-flops.json
         "method-flops.json": {"flops": {**own, "method_update_flops": counts}},
     }
     for name, data in files.items():
         (tmp_path / name).write_text(json.dumps(data))
     rows = render(tmp_path, "", "speed").splitlines()[2:]
-    # The ceiling is the two-device mix over the sweep's mean update: 5 runs of each of autosafe
-    # and sac at 2e8 FLOPs and 5 of lag at 5e8 average 3e8, so 1e11 / 3e8 = 333 seed-steps/s.
+    # The ceiling is the fastest mix (two devices on one machine, one on the other: XLA's one
+    # device already spreads a product over the cores) over the sweep's mean update: 5 runs of
+    # each of autosafe and sac at 2e8 FLOPs and 5 of lag at 5e8 average 3e8, so 1e11 / 3e8 = 333
+    # seed-steps/s and 6e10 / 3e8 = 200.
     assert rows == [
         "| CPU (avx512f), 2026-12-22 | cartpole | float32 | 300 | 250 | 1.20x | 40 | 333 |",
         "| CPU (avx512f), 2026-12-22 | cartpole | bfloat16 | 420 | 250 | 1.68x | 50 |  |",
-        "| CPU (avx2+fma), 2026-12-22 | cartpole | float32 | 340 | 310 | 1.10x | 40 | 300 |",
+        "| CPU (avx2+fma), 2026-12-22 | cartpole | float32 | 340 | 310 | 1.10x | 40 | 200 |",
     ]
 
     # Counts made under another jax, or that disagree with the peak file's own, are refused.
