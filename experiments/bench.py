@@ -1075,6 +1075,25 @@ def add_point_options(parser: argparse.ArgumentParser) -> None:
     )
 
 
+def add_grid_options(parser: argparse.ArgumentParser) -> None:
+    """The grid-vs-single section's options: its tasks, methods, seeds and product dtypes."""
+    parser.add_argument(
+        "--grid-tasks", default="cartpole,quadrotor", help="tasks of the grid-vs-single section"
+    )
+    parser.add_argument(
+        "--grid-methods", default=PAPER_METHODS, help="methods of the grid-vs-single section"
+    )
+    parser.add_argument(
+        "--grid-seeds", type=int, default=5, help="seeds per method in the grid section"
+    )
+    parser.add_argument(
+        "--grid-dtypes",
+        default="float32",
+        help="products of the grid section's grid sweeps (default float32; float32,bfloat16 "
+        "also times the grid in bfloat16 against the same float32 one-at-a-time sweep)",
+    )
+
+
 def add_section_options(parser: argparse.ArgumentParser) -> None:
     """The options of the flops, peak and grid sections, the output and the selection."""
     parser.add_argument("--matmul-reps", type=int, default=2000, help="matmuls per timed peak call")
@@ -1098,21 +1117,7 @@ def add_section_options(parser: argparse.ArgumentParser) -> None:
         default=None,
         help="JSON output (default docs/bench/bench.json; --quick: runs/bench-quick.json)",
     )
-    parser.add_argument(
-        "--grid-tasks", default="cartpole,quadrotor", help="tasks of the grid-vs-single section"
-    )
-    parser.add_argument(
-        "--grid-methods", default=PAPER_METHODS, help="methods of the grid-vs-single section"
-    )
-    parser.add_argument(
-        "--grid-seeds", type=int, default=5, help="seeds per method in the grid section"
-    )
-    parser.add_argument(
-        "--grid-dtypes",
-        default="float32",
-        help="products of the grid section's grid sweeps (default float32; float32,bfloat16 "
-        "also times the grid in bfloat16 against the same float32 one-at-a-time sweep)",
-    )
+    add_grid_options(parser)
     parser.add_argument(
         "--precision-tasks",
         default="cartpole,quadrotor",
