@@ -21,6 +21,8 @@ groups of at most two runs, one per core, each followed by one of issue 18's sho
 (E.6's goals, E.2's and E.3's variants, CBF; 5 seeds each) while those last, so that the two
 fill a sitting; the last short group is the quadruped's AutoSafe without the warm-up (issue 14),
 a variant kept in a root of its own (``seed0-no-warmup``) and not merged into ``docs/results``.
+After all of them come the quadrotor's T schedules (issue 18's E.2 there), so that they hold back
+none of the others.
 
 A method without a partner leaves its seed 4 as a group of one run. Such a group trains on one
 device (``--devices 1``), and ``train`` runs it beside the plan's next one-device group, each
@@ -175,14 +177,24 @@ NO_WARMUP = Group(
 )
 
 
+def quadrotor_schedule_groups() -> list[Group]:
+    """Issue 18's E.2 on the quadrotor: AutoSafe with T on the linear and on the exponential
+    schedule, 5 seeds x 10^6 steps each, their seed 4 in one program. They stay in float32, the
+    precision of the quadrotor AutoSafe runs they are compared with."""
+    linear, exp = "autosafe-linear", "autosafe-exp"
+    return [*method_groups("quadrotor", linear, exp), *method_groups("quadrotor", exp)[:2]]
+
+
 def build_plan() -> list[Group]:
     """The order of training: each Figure 4 group (about 1.7 h on the quadrotor, 2 h on the
-    quadruped) followed by one shorter ablation group (25-50 min) while those last."""
+    quadruped on a Zen 3) followed by one shorter ablation group (25-50 min) while those last,
+    then the quadrotor's E.2 groups (``quadrotor_schedule_groups``), last so that they never
+    hold back a Figure 4 group."""
     quad, short = figure4_groups(), ablation_groups()
     plan: list[Group] = []
     for i in range(max(len(quad), len(short))):
         plan += quad[i : i + 1] + short[i : i + 1]
-    return plan
+    return plan + quadrotor_schedule_groups()
 
 
 PLAN = build_plan()

@@ -52,6 +52,16 @@ def test_a_group_trains_two_runs_at_most_and_writes_under_its_first_seed():
     assert run_names(group) == ["autosafe@x_goal=0.2"]
 
 
+def test_the_quadrotor_schedules_come_last_with_their_seed_4_in_one_program():
+    """E.2 on the quadrotor trains after every Figure 4 and ablation group, so it holds none
+    back; its two schedules' seed 4 share a two-run program."""
+    schedules = panels.quadrotor_schedule_groups()
+    assert PLAN[-len(schedules) :] == schedules
+    assert {m for g in schedules for m in g.methods} == {"autosafe-linear", "autosafe-exp"}
+    (shared,) = [g for g in schedules if g.first == 4]
+    assert shared.methods == ("autosafe-linear", "autosafe-exp") and shared.devices is None
+
+
 def test_the_no_warmup_variant_trains_apart_and_is_not_merged(tmp_path):
     """Issue 14's quadruped AutoSafe without the warm-up: five seeds of 10^5 steps in a root of
     its own, so its ``autosafe`` runs never meet the Figure 4 ones, and no merge command."""
@@ -260,13 +270,15 @@ def test_on_a_fast_bfloat16_cpu_the_unstarted_quadrotor_and_quadruped_runs_take_
     tmp_path,
 ):
     """Every group of a (task, run) trains with the same products; the quadrotor's AutoSafe
-    and SAC (begun in float32), the cart-pole and glucose ablations stay float32; the other
-    quadrotor and quadruped runs, the no-warm-up variant included, train in bfloat16."""
+    and SAC (begun in float32), the cart-pole and glucose ablations and the quadrotor's T
+    schedules (compared with its float32 AutoSafe) stay float32; the other quadrotor and
+    quadruped runs, the no-warm-up variant included, train in bfloat16."""
     plan = panels.for_this_machine(PLAN, tmp_path / "out", tmp_path / "kept", fast=True)
     dtypes = products_by_run(plan)
     assert all(len(found) == 1 for found in dtypes.values()), dtypes
     for (variant, task, method), (dtype,) in dtypes.items():
         float32 = task in ("cartpole", "glucose") or (task, method) in panels.FLOAT32_STARTED
+        float32 = float32 or method in ("autosafe-linear", "autosafe-exp")
         assert dtype == ("float32" if float32 else "bfloat16"), (variant, task, method)
     assert ("", "quadrotor", "simplex") in dtypes and (
         "no-warmup",

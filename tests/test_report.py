@@ -176,8 +176,7 @@ def test_missing_items_say_what_training_they_need_and_whether_make_panels_plans
     missing = section(build(results, tmp_path), "missing")
     e2 = item(missing, "E.2 on quadrotor: autosafe, autosafe-linear, autosafe-exp")
     assert e2.endswith(
-        "(1.5e7 seed-steps, no kept seed group to time it yet; 1 of the 3 runs in make panels' "
-        "plan)</li>"
+        "(1.5e7 seed-steps, no kept seed group to time it yet; in make panels' plan)</li>"
     )
     assert "(5e6 seed-steps, no kept seed group to time it yet; not in make panels' plan)" in item(
         missing, "Figure 4, cart-pole"
@@ -186,6 +185,8 @@ def test_missing_items_say_what_training_they_need_and_whether_make_panels_plans
         missing, "E.6 at x_goal = 0.2: autosafe, simplex"
     )
     assert "(5e5 seed-steps" in item(missing, "the quadruped's AutoSafe without")  # 5 x 1e5
+    # The quadruped's AutoSafe is planned, its T schedules are not.
+    assert "1 of the 3 runs in make panels' plan)" in item(missing, "E.2 on quadruped")
     # Figure 4's quadrotor runs come back under E.1, E.2, E.4 and E.5 but count once: 7 + 2
     # (E.2) + 2 (E.3) + 1 (CBF) runs of 5 x 1e6.
     total = html.unescape(re.search(r"<p>In all.*?</p>", missing).group(0))
@@ -197,12 +198,12 @@ def test_missing_items_say_what_training_they_need_and_whether_make_panels_plans
     done.write_text(json.dumps({"median_seed_steps_per_s": 1000.0}))
     missing = section(build(results, tmp_path), "missing")
     e2 = item(missing, "E.2 on quadrotor")
-    assert "(1.3e7 seed-steps, about 3.6 h; 1 of the 3 runs in make panels' plan)" in e2
+    assert "(1.3e7 seed-steps, about 3.6 h; in make panels' plan)" in e2
     assert "quadrotor 1000)" in missing
     # Its sittings ran at half that (slow chunks, pauses): the hours become a range.
     done.write_text(json.dumps({"median_seed_steps_per_s": 1000.0, "seed_steps_per_s": 500.0}))
     missing = section(build(results, tmp_path), "missing")
-    assert "(1.3e7 seed-steps, about 3.6–7.2 h; 1 of" in item(missing, "E.2 on quadrotor")
+    assert "(1.3e7 seed-steps, about 3.6–7.2 h; in make" in item(missing, "E.2 on quadrotor")
     assert "median chunks (quadrotor 1000)" in missing
     assert "sittings' rate (quadrotor 500)" in html.unescape(missing)
     # All of AutoSafe's groups kept (its seed 4 shares a program with SAC's): nothing to train.
