@@ -22,8 +22,12 @@ within ``zone_radius`` of A in x-y, detaches within ``zone_radius`` of B; after 
 stays B). Observation (25,): ``(x, y, z, roll, pitch, yaw, vx, vy, vz, wx, wy, wz, x_rel, y_rel,
 z_rel, phase)`` (world position and velocity, body rates, goal minus position with goal height
 z*, phase 0 before pick-up and 1 after) then ``e`` (9,). Reward (App. D.2.4):
-``-w_d |p - g| - w_h |yaw - bearing(g)| - w_z |z - z*| + R1 [pick-up] + R2 [delivery]``, the
-indicators paid once, at the step the zone is reached.
+``-w_d (|p - g| + [before pick-up] |B - A|) - w_h |yaw - bearing(g)| - w_z |z - z*| + R1 [pick-up]
++ R2 [delivery]``, the indicators paid once, at the step the zone is reached. The bracketed leg
+``|B - A|`` is ours (``route_reward``): without it, reaching A moves the goal 2.1 m away and
+picking the package up lowers the return. So is the fall's charge (``fall_cost``): a violating
+step also pays its state's reward for every controller step left in the episode, since with
+negative rewards and plain termination falling at once scores best.
 
 Safety (``lmi.models.quadruped``): ``0.16 <= z <= 0.8`` m and ``-0.1 <= vx <= 0.6`` m/s
 (heading-frame forward speed); a violation (or a non-finite state) ends the episode.
@@ -64,6 +68,14 @@ class QuadrupedParams:
       flat_radius: m, flat patch around the start.
       goal_a, goal_b: (2,) x-y centres of the pick-up and drop-off zones. zone_radius: m.
       w_d, w_h, w_z, r_pickup, r_delivery: reward weights (App. D.2.4).
+      route_reward: 1 (ours, the default) adds the leg from A to B to the positional term
+        before pick-up, so the term measures the route still to walk and does not jump at the
+        pick-up; 0 is App. D.2.4's distance to the current goal, under which picking the
+        package up costs return (docs/tasks/quadruped.md).
+      fall_cost: 1 (ours, the default) charges a violating step, besides its own reward, the
+        reward of the state it ended in for each of the episode's remaining controller steps
+        (the fallen robot stays there), so every return covers the whole 15 s; 0 is the paper's
+        plain termination, under which falling at once saves the remaining steps' penalties.
       init_noise: half-width of the uniform noise on every envelope coordinate at reset,
         relative to the envelope's half-extent in that coordinate.
       dt: s, the low-level controller's period (200 Hz). substeps: physics steps per
@@ -83,6 +95,8 @@ class QuadrupedParams:
     w_z: float = 0.25
     r_pickup: float = 2.5
     r_delivery: float = 50.0
+    route_reward: float = 1.0
+    fall_cost: float = 1.0
     init_noise: float = 0.1
     dt: float = qm.CONTROL_DT
     substeps: int = struct.field(pytree_node=False, default=2)
@@ -151,12 +165,21 @@ def current_goal(phase: jax.Array, params: QuadrupedParams) -> jax.Array:
 
 
 def task_reward(
-    body: qc.BodyState, goal: jax.Array, picked: jax.Array, delivered: jax.Array, params
+    body: qc.BodyState,
+    phase: jax.Array,
+    picked: jax.Array,
+    delivered: jax.Array,
+    params: QuadrupedParams,
 ) -> jax.Array:
-    """() reward of App. D.2.4; picked / delivered: () 1.0 at the step the zone is reached."""
+    """() reward of App. D.2.4 in ``phase`` () (its goal: ``current_goal``), with the route
+    term of ``params.route_reward``; picked / delivered: () 1.0 at the step the zone is reached.
+    """
+    goal = current_goal(phase, params)
     rel = goal - body.pos
     bearing = jnp.arctan2(rel[1], rel[0])
-    r_d = -jnp.linalg.norm(rel)
+    leg = jnp.linalg.norm(jnp.asarray(params.goal_b) - jnp.asarray(params.goal_a))
+    still_to_walk = jnp.where(phase < 0.5, leg, 0.0)
+    r_d = -jnp.linalg.norm(rel) - params.route_reward * still_to_walk
     r_h = -jnp.abs(wrap_angle(body.euler[2] - bearing))
     r_z = -jnp.abs(body.pos[2] - qm.Z_STAR)
     return (
@@ -166,6 +189,17 @@ def task_reward(
         + params.r_pickup * picked
         + params.r_delivery * delivered
     )
+
+
+def fall_charge(
+    body: qc.BodyState, phase: jax.Array, steps: jax.Array, params: QuadrupedParams
+) -> jax.Array:
+    """() what an episode that ends at ``body`` after ``steps`` () policy steps still owes:
+    ``fall_cost`` times the reward of that state (no indicator) for each remaining controller
+    step of the episode."""
+    zero = jnp.zeros((), jnp.float32)
+    remaining = (params.episode_length - steps) * params.action_repeat
+    return params.fall_cost * remaining * task_reward(body, phase, zero, zero, params)
 
 
 def observe(body: qc.BodyState, e: jax.Array, phase: jax.Array, params) -> jax.Array:
@@ -312,7 +346,7 @@ class Quadruped(SafeEnv):
         near = jnp.linalg.norm(goal[:2] - body.pos[:2]) < params.zone_radius
         picked = (near & (carry.phase < 0.5)).astype(jnp.float32)
         delivered = (near & (carry.phase > 0.5) & (carry.phase < 1.5)).astype(jnp.float32)
-        reward = task_reward(body, goal, picked, delivered, params)
+        reward = task_reward(body, carry.phase, picked, delivered, params)
         broken = ~jnp.all(jnp.isfinite(data.qpos)) | ~jnp.all(jnp.isfinite(data.qvel))
         violated = jnp.maximum(
             violation(self.safety_rows, self.safety_rhs, envelope_coords(body)),
@@ -357,8 +391,16 @@ class Quadruped(SafeEnv):
         e = envelope_coords(body)
         obs = observe(body, e, carry.phase, params)
         info = {"phase": carry.phase, "comp": carry.comp}
+        owed = carry.violated * fall_charge(body, carry.phase, state.steps + 1, params)
         return transition(
-            state, carry.data, obs, e, carry.reward, carry.violated, params.episode_length, info
+            state,
+            carry.data,
+            obs,
+            e,
+            carry.reward + owed,
+            carry.violated,
+            params.episode_length,
+            info,
         )
 
 
@@ -368,6 +410,7 @@ __all__ = [
     "QuadrupedParams",
     "current_goal",
     "envelope_coords",
+    "fall_charge",
     "observe",
     "task_reward",
     "terrain",

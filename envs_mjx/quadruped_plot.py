@@ -1,9 +1,12 @@
 """Top-down picture of one quadruped episode over its terrain with zones A and B.
 
-``python -m envs_mjx.quadruped_plot [--out docs/images/quadruped_delivery.png] [--seed N]``:
-one 15-s episode on a random block terrain under a scripted navigator (``navigator_action``:
-the envelope action ``K e`` plus a yaw-rate command towards the current goal), the trunk's x-y
-path coloured by phase over the heightfield.
+``python -m envs_mjx.quadruped_plot [--out docs/images/quadruped_delivery.png] [--seed N]
+[--run RUN_DIR [--seed-index I]] [--paper-reward]``: one 15-s episode on a random block
+terrain (``--seed`` draws it) under a scripted navigator (``navigator_action``: the envelope
+action ``K e`` plus a yaw-rate command towards the current goal), or under a trained run's
+deterministic policy (``--run``: its newest checkpoint, seed ``I``), the trunk's x-y path
+coloured by phase over the heightfield. The return is the task's (``--paper-reward``: App.
+D.2.4's, without the route term and the fall's charge).
 """
 
 from __future__ import annotations
@@ -36,21 +39,33 @@ def navigator_action(state, gain: jax.Array, params) -> jax.Array:
     return (gain @ state.safety_state).at[5].add(10.0 * jnp.clip(err, -0.5, 0.5))
 
 
-def rollout(seed: int = 0):
+def rollout(seed: int = 0, policy=None, paper_reward: bool = False):
     """x-y path (T, 2), phases (T,), violations (T,), rewards (T,) and the heightfield
-    (nrow, ncol) in m of one episode under the navigator."""
+    (nrow, ncol) in m of one episode under the navigator, or under ``policy`` (a
+    ``LoadedPolicy`` of a quadruped run, deterministic) when one is given; ``paper_reward``
+    scores it with App. D.2.4's reward (``route_reward`` and ``fall_cost`` 0)."""
     from envs_mjx import make
     from lmi.envelope import load_envelope
 
-    env = make("quadruped")
-    gain = jnp.asarray(load_envelope("quadruped").K, jnp.float32)
+    if policy is None:
+        env = make("quadruped")
+        gain = jnp.asarray(load_envelope("quadruped").K, jnp.float32)
+        act = lambda s: navigator_action(s, gain, env.params)  # noqa: E731
+    else:
+        if policy.config.task != "quadruped":
+            raise ValueError(f"--run holds a {policy.config.task} run; expected a quadruped one")
+        env = policy.env
+        key = jax.random.PRNGKey(0)  # unused: the policy acts deterministically
+        act = lambda s: policy.fn(policy.params, s.obs, s.safety_state, key, True)[0]  # noqa: E731
     params = env.params
+    if paper_reward:
+        params = params.replace(route_reward=0.0, fall_cost=0.0)
 
     def run(rng):
         state = env.reset(rng)
 
         def body(s, _):
-            nxt = env.step(s, navigator_action(s, gain, params))
+            nxt = env.step(s, act(s), params)
             return nxt, (nxt.obs[0:2], nxt.info["phase"], nxt.violation, nxt.reward)
 
         _, out = jax.lax.scan(body, state, None, length=env.episode_length)
@@ -61,17 +76,14 @@ def rollout(seed: int = 0):
     return np.asarray(xy), np.asarray(phase), np.asarray(viol), np.asarray(reward), heights, params
 
 
-def main(argv: list[str] | None = None) -> None:
-    p = argparse.ArgumentParser(description=__doc__)
-    p.add_argument("--out", default="docs/images/quadruped_delivery.png")
-    p.add_argument("--seed", type=int, default=0)
-    args = p.parse_args(argv)
+def draw(episode, controller: str):
+    """A matplotlib figure of ``episode`` (``rollout``'s tuple) titled with ``controller``."""
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    xy, phase, viol, reward, heights, params = rollout(args.seed)
+    xy, phase, viol, reward, heights, params = episode
     extent = (
         HFIELD_CENTRE[0] - HFIELD_SIZE[0],
         HFIELD_CENTRE[0] + HFIELD_SIZE[0],
@@ -89,14 +101,34 @@ def main(argv: list[str] | None = None) -> None:
         ax.annotate(name, centre, ha="center", va="center", fontsize=14)
     ax.set(xlabel="x (m)", ylabel="y (m)", xlim=(-1.0, 4.5), ylim=(-2, 2), aspect="equal")
     ax.set_title(
-        f"quadruped, 15 s under K e + yaw navigator: {int(viol.sum())} violations, "
-        f"final phase {int(phase[-1])}"
+        f"quadruped, 15 s under {controller}:\n{int(viol.sum())} violations, "
+        f"final phase {int(phase[-1])}, return {reward.sum():.0f}"
     )
     ax.legend(loc="upper left")
     fig.tight_layout()
+    return fig
+
+
+def main(argv: list[str] | None = None) -> None:
+    p = argparse.ArgumentParser(description=__doc__)
+    p.add_argument("--out", default="docs/images/quadruped_delivery.png")
+    p.add_argument("--seed", type=int, default=0, help="draws the terrain and the start")
+    p.add_argument("--run", default=None, help="a quadruped run directory: walk its policy")
+    p.add_argument("--seed-index", type=int, default=0, help="which of the run's seeds")
+    p.add_argument("--paper-reward", action="store_true", help="score with App. D.2.4's reward")
+    args = p.parse_args(argv)
+    policy, controller = None, "K e + yaw navigator"
+    if args.run is not None:
+        from autosafe_jax.inference import load_policy
+
+        policy = load_policy(args.run, args.seed_index)
+        controller = f"{policy.config.method} (seed {policy.config.seed + args.seed_index})"
+    episode = rollout(args.seed, policy, args.paper_reward)
+    fig = draw(episode, controller)
     from autosafe_jax.storage import atomic_write
 
     atomic_write(Path(args.out), lambda f: fig.savefig(f, format="png", dpi=120))
+    _, phase, viol, reward, _, _ = episode
     print(
         f"saved {args.out}; final phase {int(phase[-1])}, violations {int(viol.sum())}, "
         f"return {reward.sum():.1f}"

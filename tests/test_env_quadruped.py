@@ -292,6 +292,22 @@ def test_violation_flags(env, batch_step):
     )
     assert np.all(np.asarray(nxt.violation) == 1.0) and np.all(np.asarray(nxt.done) == 1.0)
     assert np.all(np.asarray(nxt.truncation) == 0.0)
+    # the fall's charge: the paper's plain termination pays only the step's own reward; ours
+    # adds the fallen state's reward for each of the 749 * 4 controller steps left
+    from envs_mjx.quadruped import task_reward
+
+    plain = step(
+        reset_at(jax.random.split(jax.random.PRNGKey(0), 2), e0, params),
+        jnp.zeros((2, 6)),
+        params.replace(fall_cost=0.0),
+    )
+    assert step._cache_size() == 1
+    body = jax.vmap(qc.body_state)(nxt.pipeline_state.qpos, nxt.pipeline_state.qvel)
+    zeros = jnp.zeros(2)
+    fallen = jax.vmap(task_reward, in_axes=(0, 0, 0, 0, None))(body, zeros, zeros, zeros, params)
+    left = (params.episode_length - 1) * params.action_repeat
+    np.testing.assert_allclose(nxt.reward - plain.reward, left * fallen, rtol=1e-5)
+    assert np.all(np.asarray(fallen) < 0.0)
 
 
 def _check_envelope_gain(rollout):
@@ -444,3 +460,59 @@ def test_violation_inside_the_repeat_ends_the_step_there(repeat_fns):
     assert float(one.violation) == 1.0 and float(one.done) == 1.0
     np.testing.assert_allclose(one.pipeline_state.qpos, first.pipeline_state.qpos, atol=1e-6)
     np.testing.assert_allclose(float(one.reward), float(first.reward), rtol=1e-6)
+
+
+def _trunk_at(xy: np.ndarray) -> qc.BodyState:
+    """Body states (N,) at x-y points ``xy`` (N, 2), at the nominal height, level, at rest."""
+    n = len(xy)
+    pos = jnp.concatenate([jnp.asarray(xy, jnp.float32), jnp.full((n, 1), qm.Z_STAR)], axis=1)
+    zeros = jnp.zeros((n, 3))
+    return qc.BodyState(
+        pos,
+        jnp.tile(jnp.eye(3), (n, 1, 1)),
+        zeros,
+        zeros,
+        zeros,
+        jnp.zeros((n, 12)),
+        jnp.zeros((n, 12)),
+    )
+
+
+def _episode_return(params, xy, phase, picked, delivered) -> float:
+    """Sum of ``task_reward`` (heading term off) along a scripted path of x-y points (N, 2)."""
+    from envs_mjx.quadruped import task_reward
+
+    params = params.replace(w_h=0.0)
+    rewards = jax.vmap(task_reward, in_axes=(0, 0, 0, 0, None))(
+        _trunk_at(xy), jnp.asarray(phase), jnp.asarray(picked), jnp.asarray(delivered), params
+    )
+    return float(rewards.sum())
+
+
+def test_route_reward_pays_for_the_pick_up_and_the_paper_reward_does_not():
+    """At A's centre, moving to phase 1 changes the route reward (the default) by less than a
+    zone radius, and drops App. D.2.4's (``route_reward=0``) by the leg ``|B - A|``. Over one
+    episode (750 steps, the walk to A shared), picking up at A and walking to B at the gait's
+    0.26 m/s, delivering and standing there, earns more than staying just outside A's zone
+    under the route reward, and less under the paper's: the trap the learned policies found."""
+    params = QuadrupedParams()
+    a, b = np.asarray(params.goal_a), np.asarray(params.goal_b)
+    leg = float(np.linalg.norm(b - a))
+    at_a = np.stack([a, a])
+    for route, jump in ((1.0, 0.0), (0.0, leg)):
+        p = params.replace(route_reward=route)
+        before = _episode_return(p, at_a[:1], [0.0], [0.0], [0.0])
+        after = _episode_return(p, at_a[:1], [1.0], [0.0], [0.0])
+        assert abs(before - after - jump) < 1e-4, (route, before, after)
+    length, walk = params.episode_length, int(np.ceil(leg / (qm.VX_STAR * 0.02)))
+    path = a + np.minimum(np.arange(length) / walk, 1.0)[:, None] * (b - a)
+    phase = np.where(np.arange(length) == 0, 0.0, np.where(np.arange(length) <= walk, 1.0, 2.0))
+    picked = (np.arange(length) == 0).astype(np.float32)
+    delivered = (np.arange(length) == walk).astype(np.float32)
+    edge = np.tile(a + np.array([params.zone_radius + 0.01, 0.0]), (length, 1))
+    zeros = np.zeros(length, np.float32)
+    for route, delivery_wins in ((1.0, True), (0.0, False)):
+        p = params.replace(route_reward=route)
+        deliver = _episode_return(p, path, phase, picked, delivered)
+        loiter = _episode_return(p, edge, zeros, zeros, zeros)
+        assert (deliver > loiter) == delivery_wins, (route, deliver, loiter)
