@@ -292,7 +292,7 @@ def grid_comparison(points: dict[str, list[dict[str, Any]]]) -> dict[str, Any]:
     }
     for mode in [m for m in points if m not in ("grid", "single")]:
         rate = sweep_rate(points[mode])
-        out.setdefault("by_dtype", {})[modes_dtype(mode)] = {
+        out.setdefault("by_dtype", {})[mode.removeprefix("grid-")] = {
             "grid_seed_steps_per_s": rate,
             "grid_speedup": rate / single if rate and single else None,
             "grid_compile_s": sum(r.get("compile_s", 0.0) for r in points[mode]),
@@ -1393,11 +1393,6 @@ def grid_modes(dtypes: str) -> dict[str, str]:
         )
     extra = {f"grid-{d}": d for d in names if d != "float32"}
     return {"grid": "float32", "single": "float32", **extra}
-
-
-def modes_dtype(mode: str) -> str:
-    """The products of a ``grid_modes`` sweep: ``grid-bfloat16`` -> ``bfloat16``."""
-    return mode.removeprefix("grid-") if mode.startswith("grid-") else "float32"
 
 
 def grid_section(args: argparse.Namespace) -> dict[str, Any]:
