@@ -26,7 +26,7 @@ z*, phase 0 before pick-up and 1 after) then ``e`` (9,). Reward (App. D.2.4):
 + R2 [delivery]``, the indicators paid once, at the step the zone is reached. The bracketed leg
 ``|B - A|`` is ours (``route_reward``): without it, reaching A moves the goal 2.1 m away and
 picking the package up lowers the return. So is the fall's charge (``fall_cost``): a violating
-step also pays its state's reward for every controller step left in the episode, since with
+step also pays its state's reward for every controller step of the policy steps left, since with
 negative rewards and plain termination falling at once scores best.
 
 Safety (``lmi.models.quadruped``): ``0.16 <= z <= 0.8`` m and ``-0.1 <= vx <= 0.6`` m/s
@@ -73,8 +73,9 @@ class QuadrupedParams:
         pick-up; 0 is App. D.2.4's distance to the current goal, under which picking the
         package up costs return (docs/tasks/quadruped.md).
       fall_cost: 1 (ours, the default) charges a violating step, besides its own reward, the
-        reward of the state it ended in for each of the episode's remaining controller steps
-        (the fallen robot stays there), so every return covers the whole 15 s; 0 is the paper's
+        reward of the state it ended in for each controller step of the episode's remaining
+        policy steps (the fallen robot stays there), so every return covers the whole 15 s, less
+        the rest of the violating step's own repeat; 0 is the paper's
         plain termination, under which falling at once saves the remaining steps' penalties.
       init_noise: half-width of the uniform noise on every envelope coordinate at reset,
         relative to the envelope's half-extent in that coordinate.
@@ -195,8 +196,8 @@ def fall_charge(
     body: qc.BodyState, phase: jax.Array, steps: jax.Array, params: QuadrupedParams
 ) -> jax.Array:
     """() what an episode that ends at ``body`` after ``steps`` () policy steps still owes:
-    ``fall_cost`` times the reward of that state (no indicator) for each remaining controller
-    step of the episode."""
+    ``fall_cost`` times the reward of that state (no indicator) for each controller step of the
+    episode's remaining policy steps."""
     zero = jnp.zeros((), jnp.float32)
     remaining = (params.episode_length - steps) * params.action_repeat
     return params.fall_cost * remaining * task_reward(body, phase, zero, zero, params)

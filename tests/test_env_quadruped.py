@@ -293,7 +293,7 @@ def test_violation_flags(env, batch_step):
     assert np.all(np.asarray(nxt.violation) == 1.0) and np.all(np.asarray(nxt.done) == 1.0)
     assert np.all(np.asarray(nxt.truncation) == 0.0)
     # the fall's charge: the paper's plain termination pays only the step's own reward; ours
-    # adds the fallen state's reward for each of the 749 * 4 controller steps left
+    # adds the fallen state's reward for each controller step of the 749 policy steps left
     from envs_mjx.quadruped import task_reward
 
     plain = step(
@@ -403,8 +403,9 @@ def repeat_fns(env, batch_step):
     """Reset and one policy step (the task's repeat) from ``batch_step``'s programs, on a batch
     of two equal starts (its shapes, so nothing compiles again), and one controller step
     (repeat 1, four times the episode length so the same time limit holds) batched the same
-    way (so the two differ in the repeat only), jitted once."""
-    held = env.params
+    way (so the two differ in the repeat only), jitted once. Both without the fall's charge,
+    which counts the episode's remaining policy steps (``test_violation_flags`` checks it)."""
+    held = env.params.replace(fall_cost=0.0)
     single = held.replace(action_repeat=1, episode_length=held.episode_length * held.action_repeat)
     reset_at, step = batch_step
     first = functools.partial(jax.tree.map, lambda x: x[0])
