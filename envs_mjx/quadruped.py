@@ -75,8 +75,8 @@ class QuadrupedParams:
       fall_cost: 1 (ours, the default) charges a violating step, besides its own reward, the
         reward of the state it ended in for each controller step of the episode's remaining
         policy steps (the fallen robot stays there), so every return covers the whole 15 s, less
-        the rest of the violating step's own repeat; 0 is the paper's
-        plain termination, under which falling at once saves the remaining steps' penalties.
+        the rest of the violating step's own repeat; 0 is the paper's plain termination,
+        under which falling at once saves the remaining steps' penalties.
       init_noise: half-width of the uniform noise on every envelope coordinate at reset,
         relative to the envelope's half-extent in that coordinate.
       dt: s, the low-level controller's period (200 Hz). substeps: physics steps per
