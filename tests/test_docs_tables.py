@@ -32,6 +32,7 @@ REQUIRED = {
         "deploy-demo:deploy",
         "mismatch/quadrotor:mismatch",
         "quadrotor:summary",
+        "quadruped:summary",
         "../bench:speed",
     },
     "docs/deployment.md": {"deploy-demo:deploy", "../bench:latency"},
@@ -40,6 +41,7 @@ REQUIRED = {
     "docs/results-cartpole.md": {"cartpole:curve", "cartpole:timing"},
     "docs/results-glucose.md": {"glucose:curve", "glucose:timing"},
     "docs/results-quadrotor.md": {"quadrotor:curve", "quadrotor:timing", "quadrotor:intervention"},
+    "docs/results-quadruped.md": {"quadruped:curve", "quadruped:timing", "quadruped:intervention"},
     "docs/results-mismatch.md": {
         "mismatch:safe-controller",
         "mismatch/quadrotor:mismatch",
