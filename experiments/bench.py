@@ -401,17 +401,9 @@ def analytic_update_flops(obs: int, act: int, hidden: tuple[int, ...], batch: in
     return float(4 * a + 6 * c)
 
 
-def update_scan(
-    task: str,
-    method: str,
-    reps: int,
-    wrap: Callable | None = None,
-    matmul_dtype: str = "float32",
-) -> tuple[Any, tuple, Any]:
-    """``reps`` SAC updates of ``task``/``method`` (paper sizes, one seed, the hidden layers'
-    products in ``matmul_dtype``) on one fixed random batch in one jitted ``lax.scan``:
-    (compiled scan, its arguments, (trainer, batch)). ``wrap`` replaces the update function by
-    ``wrap(update)`` (an alternative to time)."""
+def update_inputs(task: str, method: str, matmul_dtype: str = "float32") -> tuple[Any, Any, Any]:
+    """(trainer, initial state, one random batch of ``batch_size`` transitions) of
+    ``task``/``method`` at the paper's sizes, one seed, a 1000-transition buffer."""
     import jax
 
     from autosafe_jax.config import paper_config
@@ -426,7 +418,23 @@ def update_scan(
         ),
         state.buffer.data,
     )
+    return trainer, state, batch
 
+
+def update_scan(
+    task: str,
+    method: str,
+    reps: int,
+    wrap: Callable | None = None,
+    matmul_dtype: str = "float32",
+) -> tuple[Any, tuple, Any]:
+    """``reps`` SAC updates of ``task``/``method`` (paper sizes, one seed, the hidden layers'
+    products in ``matmul_dtype``) on one fixed random batch in one jitted ``lax.scan``:
+    (compiled scan, its arguments, (trainer, batch)). ``wrap`` replaces the update function by
+    ``wrap(update)`` (an alternative to time)."""
+    import jax
+
+    trainer, state, batch = update_inputs(task, method, matmul_dtype)
     update = wrap(trainer.agent.update) if wrap else trainer.agent.update
 
     def many(agent, keys):
@@ -471,17 +479,11 @@ def flops_point(spec: dict[str, Any]) -> dict[str, Any]:
 
 def method_update_flops(task: str, method: str) -> float | None:
     """XLA's FLOP count of one ``method`` update on ``task`` at its paper sizes, compiled on a
-    batch of the initial buffer (counted, not run). SAC-Lagrangian's cost critics make its
+    batch of ``update_inputs`` (counted, not run). SAC-Lagrangian's cost critics make its
     update dearer than the others'."""
     import jax
 
-    from autosafe_jax.config import paper_config
-    from autosafe_jax.train import make_train
-
-    config = paper_config(task, method, seeds=1, buffer_size=1000)
-    trainer = make_train(config)
-    state = trainer.init(jax.random.PRNGKey(0))
-    batch = jax.tree.map(lambda leaf: leaf[: config.batch_size], state.buffer.data)
+    trainer, state, batch = update_inputs(task, method)
     update = jax.jit(trainer.agent.update).lower(state.agent, batch, jax.random.PRNGKey(1))
     return cost_stats(update.compile()).get("flops")
 
