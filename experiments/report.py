@@ -762,7 +762,7 @@ def autosafe_best_check(runs: dict[str, Run]) -> Check:
         )
         + f"; its {auto_violations} training violations are "
         + (f"more than {', '.join(map(method_name, fewer))}'s" if fewer else "the fewest")
-        + f" ({len(others)} baselines)."
+        + f" ({len(others)} baseline{'' if len(others) == 1 else 's'})."
     )
     return Check(claim, verdict, reason)
 
