@@ -40,8 +40,9 @@ def navigator_action(state, gain: jax.Array, params) -> jax.Array:
 
 
 def rollout(seed: int = 0, policy=None, paper_reward: bool = False):
-    """x-y path (T, 2), phases (T,), violations (T,), rewards (T,) and the heightfield
-    (nrow, ncol) in m of one episode under the navigator, or under ``policy`` (a
+    """x-y path (T, 2), phases (T,), violations (T,), rewards (T,) (T policy steps, up to the
+    one that ended the episode: ``until_done``) and the heightfield (nrow, ncol) in m, and the
+    params, of one episode under the navigator, or under ``policy`` (a
     ``LoadedPolicy`` of a quadruped run, deterministic) when one is given; ``paper_reward``
     scores it with App. D.2.4's reward (``route_reward`` and ``fall_cost`` 0)."""
     from envs_mjx import make
@@ -66,14 +67,34 @@ def rollout(seed: int = 0, policy=None, paper_reward: bool = False):
 
         def body(s, _):
             nxt = env.step(s, act(s), params)
-            return nxt, (nxt.obs[0:2], nxt.info["phase"], nxt.violation, nxt.reward)
+            return nxt, (nxt.obs[0:2], nxt.info["phase"], nxt.violation, nxt.reward, nxt.done)
 
         _, out = jax.lax.scan(body, state, None, length=env.episode_length)
         return state.info["hfield"], out
 
-    hfield, (xy, phase, viol, reward) = jax.jit(run)(jax.random.PRNGKey(seed))
+    hfield, out = jax.jit(run)(jax.random.PRNGKey(seed))
+    xy, phase, viol, reward = until_done(*(np.asarray(x) for x in out))
     heights = (np.asarray(hfield).reshape(HFIELD_NROW, HFIELD_NCOL) - 0.5) * HFIELD_ELEVATION
-    return np.asarray(xy), np.asarray(phase), np.asarray(viol), np.asarray(reward), heights, params
+    return xy, phase, viol, reward, heights, params
+
+
+def until_done(*series: np.ndarray) -> tuple[np.ndarray, ...]:
+    """``series`` (T, ...) each, the last of them ``done`` (T,), cut after the first step that
+    ended the episode (its time limit or a violation): a raw env keeps stepping a fallen robot,
+    and its later rewards and violations belong to no episode. Returns the others, cut."""
+    *kept, done = series
+    ended = np.flatnonzero(done > 0.5)
+    end = int(ended[0]) + 1 if ended.size else len(done)
+    return tuple(x[:end] for x in kept)
+
+
+def violation_text(viol: np.ndarray, params) -> str:
+    """``"no violation"``, or the time at which the episode (``viol`` (T,) per policy step, cut
+    at its end by ``until_done``) broke a constraint."""
+    if not viol.any():
+        return "no violation"
+    step = int(np.argmax(viol > 0.5)) + 1
+    return f"violated at {step * params.dt * params.action_repeat:.2f} s"
 
 
 def draw(episode, controller: str):
@@ -101,7 +122,7 @@ def draw(episode, controller: str):
         ax.annotate(name, centre, ha="center", va="center", fontsize=14)
     ax.set(xlabel="x (m)", ylabel="y (m)", xlim=(-1.0, 4.5), ylim=(-2, 2), aspect="equal")
     ax.set_title(
-        f"quadruped, 15 s under {controller}:\n{int(viol.sum())} violations, "
+        f"quadruped, 15 s under {controller}:\n{violation_text(viol, params)}, "
         f"final phase {int(phase[-1])}, return {reward.sum():.0f}"
     )
     ax.legend(loc="upper left")
@@ -128,9 +149,9 @@ def main(argv: list[str] | None = None) -> None:
     from autosafe_jax.storage import atomic_write
 
     atomic_write(Path(args.out), lambda f: fig.savefig(f, format="png", dpi=120))
-    _, phase, viol, reward, _, _ = episode
+    _, phase, viol, reward, _, params = episode
     print(
-        f"saved {args.out}; final phase {int(phase[-1])}, violations {int(viol.sum())}, "
+        f"saved {args.out}; final phase {int(phase[-1])}, {violation_text(viol, params)}, "
         f"return {reward.sum():.1f}"
     )
 

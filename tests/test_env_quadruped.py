@@ -398,6 +398,23 @@ def test_navigator_turns_towards_the_current_goal(env, batch_step):
     np.testing.assert_allclose(action[5], base[5] + 10.0 * np.clip(bearing, -0.5, 0.5), atol=1e-5)
 
 
+def test_walk_ends_at_the_first_done(env):
+    """The picture's episode stops where the env ended it: a raw env keeps stepping a fallen
+    robot, and those later steps' rewards (the fall charged again) and violations must not
+    count in the walk's return or its violation time."""
+    from envs_mjx.quadruped_plot import until_done, violation_text
+
+    reward = np.array([-1.0, -2.0, -500.0, -400.0, -400.0])
+    viol = np.array([0.0, 0.0, 1.0, 1.0, 0.0])
+    done = np.array([0.0, 0.0, 1.0, 1.0, 1.0])
+    cut_reward, cut_viol = until_done(reward, viol, done)
+    assert cut_reward.sum() == -503.0 and len(cut_viol) == 3
+    period = env.params.dt * env.params.action_repeat
+    assert violation_text(cut_viol, env.params) == f"violated at {3 * period:.2f} s"
+    whole = until_done(reward, np.zeros(5), np.eye(5)[4])
+    assert len(whole[0]) == 5 and violation_text(whole[1], env.params) == "no violation"
+
+
 @pytest.fixture(scope="module")
 def repeat_fns(env, batch_step):
     """Reset and one policy step (the task's repeat) from ``batch_step``'s programs, on a batch
