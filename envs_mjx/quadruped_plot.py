@@ -122,7 +122,8 @@ def draw(episode, controller: str):
         ax.annotate(name, centre, ha="center", va="center", fontsize=14)
     ax.set(xlabel="x (m)", ylabel="y (m)", xlim=(-1.0, 4.5), ylim=(-2, 2), aspect="equal")
     ax.set_title(
-        f"quadruped, 15 s under {controller}:\n{violation_text(viol, params)}, "
+        f"quadruped, {len(viol) * params.dt * params.action_repeat:.1f} s under {controller}:\n"
+        f"{violation_text(viol, params)}, "
         f"final phase {int(phase[-1])}, return {reward.sum():.0f}"
     )
     ax.legend(loc="upper left")

@@ -413,6 +413,12 @@ def test_walk_ends_at_the_first_done(env):
     assert violation_text(cut_viol, env.params) == f"violated at {3 * period:.2f} s"
     whole = until_done(reward, np.zeros(5), np.eye(5)[4])
     assert len(whole[0]) == 5 and violation_text(whole[1], env.params) == "no violation"
+    from envs_mjx.quadruped_plot import HFIELD_NCOL, HFIELD_NROW, draw
+
+    heights = np.zeros((HFIELD_NROW, HFIELD_NCOL))
+    episode = (np.zeros((3, 2)), np.zeros(3), cut_viol, cut_reward, heights, env.params)
+    title = draw(episode, "sac").axes[0].get_title()
+    assert f"{3 * period:.1f} s under sac" in title and "violated at" in title and "-503" in title
 
 
 @pytest.fixture(scope="module")
