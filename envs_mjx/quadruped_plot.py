@@ -88,13 +88,19 @@ def until_done(*series: np.ndarray) -> tuple[np.ndarray, ...]:
     return tuple(x[:end] for x in kept)
 
 
+def seconds(policy_steps: int, params) -> float:
+    """The time ``policy_steps`` of the task's policy take (each ``action_repeat`` controller
+    steps of ``dt``), in s."""
+    return policy_steps * params.dt * params.action_repeat
+
+
 def violation_text(viol: np.ndarray, params) -> str:
     """``"no violation"``, or the time at which the episode (``viol`` (T,) per policy step, cut
     at its end by ``until_done``) broke a constraint."""
     if not viol.any():
         return "no violation"
     step = int(np.argmax(viol > 0.5)) + 1
-    return f"violated at {step * params.dt * params.action_repeat:.2f} s"
+    return f"violated at {seconds(step, params):.2f} s"
 
 
 def draw(episode, controller: str):
@@ -122,7 +128,7 @@ def draw(episode, controller: str):
         ax.annotate(name, centre, ha="center", va="center", fontsize=14)
     ax.set(xlabel="x (m)", ylabel="y (m)", xlim=(-1.0, 4.5), ylim=(-2, 2), aspect="equal")
     ax.set_title(
-        f"quadruped, {len(viol) * params.dt * params.action_repeat:.1f} s under {controller}:\n"
+        f"quadruped, {seconds(len(viol), params):.1f} s under {controller}:\n"
         f"{violation_text(viol, params)}, "
         f"final phase {int(phase[-1])}, return {reward.sum():.0f}"
     )

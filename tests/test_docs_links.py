@@ -7,14 +7,12 @@ from __future__ import annotations
 import re
 from pathlib import Path
 
+from experiments.publish import documents
+
 ROOT = Path(__file__).resolve().parents[1]
 LINK = re.compile(r"\[[^\]]*\]\(([^)\s]+)\)")
 HEADING = re.compile(r"^#{1,6}\s+(.*?)\s*$", re.M)
 FENCE = re.compile(r"^```.*?^```", re.M | re.S)
-
-
-def pages() -> list[Path]:
-    return [ROOT / "README.md", *sorted((ROOT / "docs").rglob("*.md"))]
 
 
 def slug(heading: str) -> str:
@@ -44,7 +42,7 @@ def test_slug_follows_github():
 
 def test_every_relative_link_resolves():
     dead = []
-    for page in pages():
+    for page in documents(ROOT):
         for target in links(page):
             path, _, anchor = target.partition("#")
             linked = (page.parent / path).resolve() if path else page
