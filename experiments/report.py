@@ -102,7 +102,8 @@ RULES = [
     f"E.4: tasks' learned T differ when their final means (over seeds) do not tie; T converged "
     f"when the mean |T(end) - T(3/4 of training)| is below {SETTLED_SHARE:g} of t_max - t_min; "
     f"a seed sits at the upper bound when its final T >= {AT_BOUND_SHARE:g} t_max.",
-    f"E.5: CBF reduces violations when it has fewer than SAC; its return stays below Simplex's "
+    f"E.5: CBF reduces violations when it has fewer than SAC (contradicted when it has more); "
+    f"its return stays below Simplex's "
     f"when Simplex beats it; its QP is frequently infeasible when the infeasible share of "
     f"training steps is >= {INFEASIBLE_OFTEN:g} (mean over seeds).",
     "E.6: per goal, reproduced when AutoSafe beats Simplex, contradicted when Simplex beats "
@@ -1304,6 +1305,85 @@ def e4_section(results: Path) -> Section:
 # --- E.5: CBF -------------------------------------------------------------------------------------
 
 
+class CbfReach(NamedTuple):
+    """What an envelope's CBF rows let the action do: ``unmovable`` names the state coordinates
+    of the rows whose ``G`` row is zero (the action cannot move them), ``rows`` counts all rows,
+    ``box_share`` is the share of the action box they allow at ``e = 0`` and ``interval`` that
+    allowed range when the action has one dimension (else None)."""
+
+    rows: int
+    unmovable_rows: int
+    unmovable: tuple[str, ...]
+    box_share: float
+    interval: tuple[float, float] | None
+
+
+def action_box(rows: np.ndarray, rhs: np.ndarray) -> tuple[np.ndarray, np.ndarray] | None:
+    """(low, high) (m,) of the action rows ``rows u <= rhs`` (k, m) when each row bounds one
+    coordinate, with unit weight, from one side; None for any other polytope."""
+    m = rows.shape[1]
+    low, high = np.full(m, -np.inf), np.full(m, np.inf)
+    for row, b in zip(rows, rhs, strict=True):
+        nonzero = np.flatnonzero(row)
+        if nonzero.size != 1 or abs(row[nonzero[0]]) != 1.0:
+            return None
+        j = int(nonzero[0])
+        if row[j] > 0:
+            high[j] = min(high[j], b)
+        else:
+            low[j] = max(low[j], -b)
+    return (low, high) if np.isfinite(low).all() and np.isfinite(high).all() else None
+
+
+def cbf_reach(task: str, envelopes: Path, samples: int = 20000) -> CbfReach | None:
+    """The CBF rows of ``task``'s committed envelope (``autosafe_jax.cbf.cbf_rows``, the
+    paper's k) at ``e = 0``: which the action cannot move, and the share of the action box they
+    allow (``samples`` uniform draws, seeded); None without the envelope or a box."""
+    from autosafe_jax.cbf import CBF_K, cbf_rows
+    from lmi.envelope import EnvelopeMissingError, load_envelope
+
+    try:
+        env = load_envelope(task, envelopes)
+    except EnvelopeMissingError:
+        return None
+    box = action_box(env.action_rows, env.action_rhs)
+    if box is None or env.A is None:
+        return None
+    discrete = env.time == "discrete"
+    G, r0, _ = cbf_rows(env.A, env.B, env.state_rows, env.state_rhs, env.a_star, CBF_K, discrete)
+    dead = ~np.any(np.abs(G) > 0.0, axis=1)
+    touched = np.any(np.abs(env.state_rows[dead]) > 0.0, axis=0)
+    action = env.a_star + np.random.default_rng(0).uniform(*box, (samples, G.shape[1]))
+    allowed = np.all(action @ G.T <= r0, axis=1)
+    interval = None
+    if G.shape[1] == 1 and allowed.any():
+        interval = (float(action[allowed, 0].min()), float(action[allowed, 0].max()))
+    unmovable = tuple(n for n, t in zip(env.state_names, touched, strict=True) if t)
+    return CbfReach(len(G), int(dead.sum()), unmovable, float(allowed.mean()), interval)
+
+
+def cbf_reach_notes(task: str, reach: CbfReach | None) -> list[str]:
+    """Plain-language notes on ``cbf_reach``'s figures for ``task`` ([] without them)."""
+    if reach is None:
+        return []
+    label, notes = TASK_LABELS[task], []
+    if reach.unmovable_rows:
+        notes.append(
+            f"{label}: {reach.unmovable_rows} of the filter's {reach.rows} rows (those on "
+            f"{', '.join(reach.unmovable)}) have L_g h = 0 on the envelope's linear model: the "
+            "action does not appear in them (relative degree above one), so the filter cannot act "
+            "on them before they are broken and is infeasible once they are."
+        )
+    allowed = f"{100 * reach.box_share:.3g} % of the action box"
+    if reach.interval is not None:
+        allowed += f", the range [{reach.interval[0]:.3g}, {reach.interval[1]:.3g}]"
+    notes.append(
+        f"{label}: at the envelope's centre (e = 0) the rows allow {allowed} (k = 0.5); an "
+        "actor's action outside it is moved onto its edge."
+    )
+    return notes
+
+
 def cbf_table(task: str, runs: dict[str, Run]) -> Table:
     """Per run: final return, violations, and (CBF) the infeasible share of training steps."""
     places = decimals([final(r).mean for r in runs.values()])
@@ -1312,12 +1392,19 @@ def cbf_table(task: str, runs: dict[str, Run]) -> Table:
         counts = violation_counts(run)
         shares = infeasible_shares(run) if run.method == "cbf" else None
         share_text = "—" if shares is None else ", ".join(f"{100 * s:.2f} %" for s in shares)
+        changed = run.curves.get("intervention_rate") if run.method == "cbf" else None
+        changed_text = (
+            "—"
+            if changed is None
+            else ", ".join(f"{100 * c:.1f} %" for c in np.nanmean(changed, axis=1))
+        )
         rows.append(
             [
                 run_label(run),
                 return_text(final(run), places),
                 violations_text(sum(counts), counts),
                 share_text,
+                changed_text,
             ]
         )
     header = [
@@ -1325,6 +1412,7 @@ def cbf_table(task: str, runs: dict[str, Run]) -> Table:
         "final eval return (mean ± s.e.)",
         "training violations: all (per seed)",
         "infeasible QP steps per seed (CBF)",
+        "training steps whose action the filter changed, per seed (CBF)",
     ]
     return Table(f"{TASK_LABELS[task]}: CBF beside the others", header, rows)
 
@@ -1341,7 +1429,7 @@ def cbf_checks(task: str, runs: dict[str, Run]) -> list[Check]:
     checks = []
     if "sac" in runs:
         mine, sac = sum(violation_counts(cbf)), sum(violation_counts(runs["sac"]))
-        verdict = "reproduced" if mine < sac else "not reproduced"
+        verdict = "reproduced" if mine < sac else "contradicted" if mine > sac else "not reproduced"
         checks.append(Check(claims[0], verdict, f"CBF {mine} against SAC {sac} (all seeds)."))
     else:
         checks.append(missing_check(claims[0], "no SAC run"))
@@ -1365,9 +1453,11 @@ def cbf_checks(task: str, runs: dict[str, Run]) -> list[Check]:
     return checks
 
 
-def e5_task(results: Path, task: str) -> Section:
-    """E.5's share of one task: CBF beside SAC, Simplex and AutoSafe."""
+def e5_task(results: Path, task: str, envelopes: Path) -> Section:
+    """E.5's share of one task: CBF beside SAC, Simplex and AutoSafe, with what the filter's
+    rows let the action do (``cbf_reach``)."""
     runs = plain_runs(load_task(results, task), ("cbf", "autosafe", "simplex", "sac"))
+    notes = cbf_reach_notes(task, cbf_reach(task, envelopes))
     absent = tuple(m for m in ("cbf", "simplex", "sac") if m not in runs)
     missing = (
         [sweep_missing(f"E.5 on {TASK_LABELS[task]}: {', '.join(absent)}", task, absent)]
@@ -1376,19 +1466,21 @@ def e5_task(results: Path, task: str) -> Section:
     )
     if "cbf" not in runs:
         claim = f"{TASK_LABELS[task]}: CBF reduces violations, trails Simplex, often infeasible."
-        return fragment(checks=[missing_check(claim, f"no cbf run on {task}")], missing=missing)
+        checks = [missing_check(claim, f"no cbf run on {task}")]
+        return fragment(checks=checks, missing=missing, notes=notes)
     label = TASK_LABELS[task]
     return fragment(
         checks=cbf_checks(task, runs),
         missing=missing,
+        notes=notes,
         figures=[curves_figure(f"{label}, CBF", runs)],
         tables=[cbf_table(task, runs)],
     )
 
 
-def e5_section(results: Path) -> Section:
+def e5_section(results: Path, envelopes: Path) -> Section:
     """E.5 on the paper's two tasks (cart-pole and the quadrotor)."""
-    parts = [e5_task(results, task) for task in E5_TASKS]
+    parts = [e5_task(results, task, envelopes) for task in E5_TASKS]
     return assemble("e5", "E.5 (Figure 13): a CBF safety filter", PAPER["e5"], parts)
 
 
@@ -1976,7 +2068,7 @@ def build_sections(results: Path, envelopes: Path) -> list[Section]:
         e2_section(results),
         e3_section(results),
         e4_section(results),
-        e5_section(results),
+        e5_section(results, envelopes),
         e6_section(results),
     ]
 

@@ -9,6 +9,7 @@ import re
 import shutil
 from pathlib import Path
 
+import numpy as np
 import pytest
 
 from experiments.report import build_report, combine_verdicts
@@ -349,3 +350,45 @@ def test_the_quadruped_warmup_remark_compares_the_runs_with_and_without_it(tmp_p
     write_run(without.parents[1], "quadruped", "autosafe", eval_return=returns,
               train_violations=[[0, 0, 0]] * 2)  # fmt: skip
     assert row.format("contradicted") in section(build(results, tmp_path), "fig4-quadruped")
+
+
+def test_the_cbf_claims_follow_violations_return_and_infeasible_share(tmp_path):
+    """E.5 on cart-pole: fewer violations than SAC reproduces the claim and more contradicts it;
+    Simplex beating CBF's return reproduces the second claim; the infeasible share decides the
+    third."""
+    results = fixture_results(tmp_path / "results", simplex_wins=True)
+    write_run(
+        results, "cartpole", "sac", eval_return=[[1, 2, 3]] * 2, train_violations=[[5, 9, 9]] * 2
+    )
+    write_run(results, "cartpole", "cbf", eval_return=[[1, 50, 100], [1, 60, 110]],
+              train_violations=[[1, 2, 2]] * 2, infeasible_steps=[[100, 10, 0]] * 2)  # fmt: skip
+    e5 = section(build(results, tmp_path), "e5")
+    row = 'data-verdict="{}"><td>cart-pole: CBF'
+    assert (row + " has fewer training violations").format("reproduced") in e5
+    assert "CBF 4 against SAC 18 (all seeds)." in e5
+    assert (row + "&#x27;s return stays below").format("reproduced") in e5
+    assert (row + "&#x27;s QP is frequently infeasible").format("reproduced") in e5
+    assert "4 of the filter&#x27;s 8 rows (those on x, theta) have L_g h = 0" in e5
+
+    shutil.rmtree(results / "cartpole" / "cbf")
+    write_run(results, "cartpole", "cbf", eval_return=[[1, 50, 100], [1, 60, 110]],
+              train_violations=[[9, 20, 30]] * 2, infeasible_steps=[[0, 0, 0]] * 2)  # fmt: skip
+    e5 = section(build(results, tmp_path), "e5")
+    assert (row + " has fewer training violations").format("contradicted") in e5
+    assert (row + "&#x27;s QP is frequently infeasible").format("not reproduced") in e5
+
+
+def test_cbf_reach_finds_cartpoles_unmovable_rows_and_its_force_range():
+    """Cart-pole's envelope: the x and theta rows have no action term (relative degree 2); at
+    e = 0 its velocity rows allow |F| <= k (6 m/s) / 1.0025 = 2.99 N of the 30 N box."""
+    from experiments.report import action_box, cbf_reach
+
+    reach = cbf_reach("cartpole", ENVELOPES)
+    assert (reach.rows, reach.unmovable_rows, reach.unmovable) == (8, 4, ("x", "theta"))
+    assert reach.interval == pytest.approx((-2.99, 2.99), abs=0.01)
+    assert reach.box_share == pytest.approx(2.99 / 30, abs=0.005)
+    assert cbf_reach("no-such-task", ENVELOPES) is None
+    rows = np.array([[1.0, 0.0], [-1.0, 0.0], [0.0, 2.0], [0.0, -1.0]])
+    assert action_box(rows, np.array([1.0, 2.0, 3.0, 4.0])) is None  # a scaled row
+    low, high = action_box(rows[:2, :1], np.array([1.0, 2.0]))
+    assert (low.tolist(), high.tolist()) == ([-2.0], [1.0])
