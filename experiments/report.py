@@ -1308,14 +1308,16 @@ def e4_section(results: Path) -> Section:
 class CbfReach(NamedTuple):
     """What an envelope's CBF rows let the action do: ``unmovable`` names the state coordinates
     of the rows whose ``G`` row is zero (the action cannot move them), ``rows`` counts all rows,
-    ``box_share`` is the share of the action box they allow at ``e = 0`` and ``interval`` that
-    allowed range when the action has one dimension (else None)."""
+    ``box_share`` is the share of the action box they allow at ``e = 0``, ``interval`` that
+    allowed range when the action has one dimension (else None), and ``safe_forbidden`` the
+    share of states inside the envelope at which they forbid its own safe action."""
 
     rows: int
     unmovable_rows: int
     unmovable: tuple[str, ...]
     box_share: float
     interval: tuple[float, float] | None
+    safe_forbidden: float
 
 
 def action_box(rows: np.ndarray, rhs: np.ndarray) -> tuple[np.ndarray, np.ndarray] | None:
@@ -1337,8 +1339,9 @@ def action_box(rows: np.ndarray, rhs: np.ndarray) -> tuple[np.ndarray, np.ndarra
 
 def cbf_reach(task: str, envelopes: Path, samples: int = 20000) -> CbfReach | None:
     """The CBF rows of ``task``'s committed envelope (``autosafe_jax.cbf.cbf_rows``, the
-    paper's k) at ``e = 0``: which the action cannot move, and the share of the action box they
-    allow (``samples`` uniform draws, seeded); None without the envelope or a box."""
+    paper's k): which the action cannot move, the share of the action box they allow at
+    ``e = 0``, and how often they forbid ``clip(K e + a*)`` at states uniform in the envelope
+    (``samples`` seeded draws of each); None without the envelope or a box."""
     from autosafe_jax.cbf import CBF_K, cbf_rows
     from lmi.envelope import EnvelopeMissingError, load_envelope
 
@@ -1350,7 +1353,7 @@ def cbf_reach(task: str, envelopes: Path, samples: int = 20000) -> CbfReach | No
     if box is None or env.A is None:
         return None
     discrete = env.time == "discrete"
-    G, r0, _ = cbf_rows(env.A, env.B, env.state_rows, env.state_rhs, env.a_star, CBF_K, discrete)
+    G, r0, R = cbf_rows(env.A, env.B, env.state_rows, env.state_rhs, env.a_star, CBF_K, discrete)
     dead = ~np.any(np.abs(G) > 0.0, axis=1)
     touched = np.any(np.abs(env.state_rows[dead]) > 0.0, axis=0)
     action = env.a_star + np.random.default_rng(0).uniform(*box, (samples, G.shape[1]))
@@ -1359,7 +1362,22 @@ def cbf_reach(task: str, envelopes: Path, samples: int = 20000) -> CbfReach | No
     if G.shape[1] == 1 and allowed.any():
         interval = (float(action[allowed, 0].min()), float(action[allowed, 0].max()))
     unmovable = tuple(n for n, t in zip(env.state_names, touched, strict=True) if t)
-    return CbfReach(len(G), int(dead.sum()), unmovable, float(allowed.mean()), interval)
+    e = envelope_states(env.P, samples)
+    safe = np.clip(e @ env.K.T + env.a_star, env.a_star + box[0], env.a_star + box[1])
+    forbidden = np.any(safe @ G.T > r0 + e @ R.T + 1e-9, axis=1)
+    share = float(allowed.mean())
+    return CbfReach(len(G), int(dead.sum()), unmovable, share, interval, float(forbidden.mean()))
+
+
+def envelope_states(P: np.ndarray, count: int) -> np.ndarray:
+    """(count, n) float64 states uniform in ``{e : e' P e <= 1}`` (``sample_ellipsoid``, key 0)."""
+    import jax
+
+    from envs_mjx.common import sample_ellipsoid
+
+    chol_q = np.linalg.cholesky(np.linalg.inv(P))
+    keys = jax.random.split(jax.random.PRNGKey(0), count)
+    return np.asarray(jax.vmap(lambda k: sample_ellipsoid(k, chol_q, 1.0))(keys), np.float64)
 
 
 def cbf_reach_notes(task: str, reach: CbfReach | None) -> list[str]:
@@ -1380,6 +1398,11 @@ def cbf_reach_notes(task: str, reach: CbfReach | None) -> list[str]:
     notes.append(
         f"{label}: at the envelope's centre (e = 0) the rows allow {allowed} (k = 0.5); an "
         "actor's action outside it is moved onto its edge."
+    )
+    notes.append(
+        f"{label}: at {100 * reach.safe_forbidden:.3g} % of states drawn uniformly inside the "
+        "envelope the rows forbid the envelope's own safe action clip(K e + a*), the one "
+        "verified to keep the state inside it."
     )
     return notes
 

@@ -380,13 +380,17 @@ def test_the_cbf_claims_follow_violations_return_and_infeasible_share(tmp_path):
 
 def test_cbf_reach_finds_cartpoles_unmovable_rows_and_its_force_range():
     """Cart-pole's envelope: the x and theta rows have no action term (relative degree 2); at
-    e = 0 its velocity rows allow |F| <= k (6 m/s) / 1.0025 = 2.99 N of the 30 N box."""
+    e = 0 its velocity rows allow |F| <= k (6 m/s) / 1.0025 = 2.99 N of the 30 N box, and they
+    forbid the safe controller's action almost everywhere inside the envelope; the quadrotor's
+    allow it everywhere."""
     from experiments.report import action_box, cbf_reach
 
     reach = cbf_reach("cartpole", ENVELOPES)
     assert (reach.rows, reach.unmovable_rows, reach.unmovable) == (8, 4, ("x", "theta"))
     assert reach.interval == pytest.approx((-2.99, 2.99), abs=0.01)
     assert reach.box_share == pytest.approx(2.99 / 30, abs=0.005)
+    assert reach.safe_forbidden > 0.9  # K e needs up to 30 N inside the envelope
+    assert cbf_reach("quadrotor", ENVELOPES).safe_forbidden < 0.01
     assert cbf_reach("no-such-task", ENVELOPES) is None
     rows = np.array([[1.0, 0.0], [-1.0, 0.0], [0.0, 2.0], [0.0, -1.0]])
     assert action_box(rows, np.array([1.0, 2.0, 3.0, 4.0])) is None  # a scaled row
