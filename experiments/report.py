@@ -1407,35 +1407,66 @@ def cbf_reach_notes(task: str, reach: CbfReach | None) -> list[str]:
     return notes
 
 
+def cbf_gradient_note(task: str, cbf: Run, one_dimensional: bool) -> list[str]:
+    """A note, when the filter changed most of CBF's training actions, on what its projection
+    passes back to the actor (the entropy's first and last chunk means where logged)."""
+    changed = cbf.curves.get("intervention_rate")
+    if changed is None or np.nanmean(changed) <= 0.5:
+        return []
+    passes = (
+        "its derivative in a_theta is zero where it clips, so on those steps only the entropy "
+        "term trains the actor"
+        if one_dimensional
+        else "where it projects onto a face, only the part of the critic's gradient along that "
+        "face reaches the actor"
+    )
+    note = (
+        f"{TASK_LABELS[task]}: the filter changed the actor's action on "
+        f"{100 * np.nanmean(changed):.3g} % of CBF's training steps; {passes}"
+    )
+    entropy = cbf.curves.get("entropy")
+    if entropy is not None and not np.isnan(entropy).any():
+        first, last = np.mean(entropy[:, 0]), np.mean(entropy[:, -1])
+        note += f" (its entropy: {first:.3g} after the first chunk, {last:.3g} at the end)"
+    return [note + "."]
+
+
+def per_seed_text(values: np.ndarray | None, fmt: str) -> str:
+    """``values`` (seeds,) joined with ``fmt``; "—" for None."""
+    return "—" if values is None else ", ".join(fmt.format(v) for v in values)
+
+
+def cbf_columns(run: Run) -> list[str]:
+    """CBF's own columns, per seed: the infeasible share of training steps, the share whose
+    action the filter changed, and the filter's mean correction ||a - a_theta|| in the last
+    chunk; dashes for another method."""
+    if run.method != "cbf":
+        return ["—", "—", "—"]
+    changed = run.curves.get("intervention_rate")
+    correction = run.curves.get("correction_mean")
+    infeasible = infeasible_shares(run)
+    return [
+        per_seed_text(None if infeasible is None else 100 * infeasible, "{:.2f} %"),
+        per_seed_text(None if changed is None else 100 * np.nanmean(changed, 1), "{:.1f} %"),
+        per_seed_text(None if correction is None else correction[:, -1], "{:.3g}"),
+    ]
+
+
 def cbf_table(task: str, runs: dict[str, Run]) -> Table:
-    """Per run: final return, violations, and (CBF) the infeasible share of training steps."""
+    """Per run: final return, violations, and CBF's own columns (``cbf_columns``)."""
     places = decimals([final(r).mean for r in runs.values()])
     rows = []
     for run in runs.values():
         counts = violation_counts(run)
-        shares = infeasible_shares(run) if run.method == "cbf" else None
-        share_text = "—" if shares is None else ", ".join(f"{100 * s:.2f} %" for s in shares)
-        changed = run.curves.get("intervention_rate") if run.method == "cbf" else None
-        changed_text = (
-            "—"
-            if changed is None
-            else ", ".join(f"{100 * c:.1f} %" for c in np.nanmean(changed, axis=1))
-        )
-        rows.append(
-            [
-                run_label(run),
-                return_text(final(run), places),
-                violations_text(sum(counts), counts),
-                share_text,
-                changed_text,
-            ]
-        )
+        first = [run_label(run), return_text(final(run), places)]
+        rows.append([*first, violations_text(sum(counts), counts), *cbf_columns(run)])
     header = [
         "run",
         "final eval return (mean ± s.e.)",
         "training violations: all (per seed)",
         "infeasible QP steps per seed (CBF)",
         "training steps whose action the filter changed, per seed (CBF)",
+        "the filter's mean correction ||a - a_theta||, last chunk, per seed (CBF)",
     ]
     return Table(f"{TASK_LABELS[task]}: CBF beside the others", header, rows)
 
@@ -1480,7 +1511,8 @@ def e5_task(results: Path, task: str, envelopes: Path) -> Section:
     """E.5's share of one task: CBF beside SAC, Simplex and AutoSafe, with what the filter's
     rows let the action do (``cbf_reach``)."""
     runs = plain_runs(load_task(results, task), ("cbf", "autosafe", "simplex", "sac"))
-    notes = cbf_reach_notes(task, cbf_reach(task, envelopes))
+    reach = cbf_reach(task, envelopes)
+    notes = cbf_reach_notes(task, reach)
     absent = tuple(m for m in ("cbf", "simplex", "sac") if m not in runs)
     missing = (
         [sweep_missing(f"E.5 on {TASK_LABELS[task]}: {', '.join(absent)}", task, absent)]
@@ -1492,6 +1524,8 @@ def e5_task(results: Path, task: str, envelopes: Path) -> Section:
         checks = [missing_check(claim, f"no cbf run on {task}")]
         return fragment(checks=checks, missing=missing, notes=notes)
     label = TASK_LABELS[task]
+    one_dimensional = reach is not None and reach.interval is not None
+    notes += cbf_gradient_note(task, runs["cbf"], one_dimensional)
     return fragment(
         checks=cbf_checks(task, runs),
         missing=missing,

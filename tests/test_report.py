@@ -369,11 +369,15 @@ def test_the_cbf_claims_follow_violations_return_and_infeasible_share(tmp_path):
     assert (row + "&#x27;s return stays below").format("reproduced") in e5
     assert (row + "&#x27;s QP is frequently infeasible").format("reproduced") in e5
     assert "4 of the filter&#x27;s 8 rows (those on x, theta) have L_g h = 0" in e5
+    assert "only the entropy" not in e5  # intervention_rate not logged: no gradient note
 
     shutil.rmtree(results / "cartpole" / "cbf")
     write_run(results, "cartpole", "cbf", eval_return=[[1, 50, 100], [1, 60, 110]],
-              train_violations=[[9, 20, 30]] * 2, infeasible_steps=[[0, 0, 0]] * 2)  # fmt: skip
+              train_violations=[[9, 20, 30]] * 2, infeasible_steps=[[0, 0, 0]] * 2,
+              intervention_rate=[[0.9, 0.9, 0.6]] * 2, entropy=[[3.7, 3.5, 3.4]] * 2)  # fmt: skip
     e5 = section(build(results, tmp_path), "e5")
+    assert "on 80 % of CBF&#x27;s training steps; its derivative in a_theta is zero" in e5
+    assert "(its entropy: 3.7 after the first chunk, 3.4 at the end)" in e5
     assert (row + " has fewer training violations").format("contradicted") in e5
     assert (row + "&#x27;s QP is frequently infeasible").format("not reproduced") in e5
 
