@@ -1310,7 +1310,8 @@ class CbfReach(NamedTuple):
     of the rows whose ``G`` row is zero (the action cannot move them), ``rows`` counts all rows,
     ``box_share`` is the share of the action box they allow at ``e = 0``, ``interval`` that
     allowed range when the action has one dimension (else None), and ``safe_forbidden`` the
-    share of states inside the envelope at which they forbid its own safe action."""
+    share of states inside the envelope at which they forbid its own safe action; ``k`` the
+    class-K gain and ``action_dims`` the action's dimension."""
 
     rows: int
     unmovable_rows: int
@@ -1318,6 +1319,8 @@ class CbfReach(NamedTuple):
     box_share: float
     interval: tuple[float, float] | None
     safe_forbidden: float
+    k: float
+    action_dims: int
 
 
 def action_box(rows: np.ndarray, rhs: np.ndarray) -> tuple[np.ndarray, np.ndarray] | None:
@@ -1366,7 +1369,9 @@ def cbf_reach(task: str, envelopes: Path, samples: int = 20000) -> CbfReach | No
     safe = np.clip(e @ env.K.T + env.a_star, env.a_star + box[0], env.a_star + box[1])
     forbidden = np.any(safe @ G.T > r0 + e @ R.T + 1e-9, axis=1)
     share = float(allowed.mean())
-    return CbfReach(len(G), int(dead.sum()), unmovable, share, interval, float(forbidden.mean()))
+    forbidden_share = float(forbidden.mean())
+    counts = (len(G), int(dead.sum()))
+    return CbfReach(*counts, unmovable, share, interval, forbidden_share, CBF_K, G.shape[1])
 
 
 def envelope_states(P: np.ndarray, count: int) -> np.ndarray:
@@ -1396,7 +1401,7 @@ def cbf_reach_notes(task: str, reach: CbfReach | None) -> list[str]:
     if reach.interval is not None:
         allowed += f", the range [{reach.interval[0]:.3g}, {reach.interval[1]:.3g}]"
     notes.append(
-        f"{label}: at the envelope's centre (e = 0) the rows allow {allowed} (k = 0.5); an "
+        f"{label}: at the envelope's centre (e = 0) the rows allow {allowed} (k = {reach.k:g}); an "
         "actor's action outside it is moved onto its edge."
     )
     notes.append(
@@ -1524,7 +1529,7 @@ def e5_task(results: Path, task: str, envelopes: Path) -> Section:
         checks = [missing_check(claim, f"no cbf run on {task}")]
         return fragment(checks=checks, missing=missing, notes=notes)
     label = TASK_LABELS[task]
-    one_dimensional = reach is not None and reach.interval is not None
+    one_dimensional = reach is not None and reach.action_dims == 1
     notes += cbf_gradient_note(task, runs["cbf"], one_dimensional)
     return fragment(
         checks=cbf_checks(task, runs),
