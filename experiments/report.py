@@ -90,6 +90,18 @@ RULES = [
     "Figure 4 (the quadruped's warm-up): over the no-warm-up runs' steps, reproduced when "
     "AutoSafe with the warm-up has fewer training violations (all seeds) than without it, "
     "contradicted when it has more, not reproduced when they are equal.",
+    "§6.1 (families): over every pair of a model-based method (AutoSafe, Simplex, AdaLam, "
+    "Residual) and a model-free one (SAC, Lyapunov, SAC-Lagrangian) on a task, reproduced when "
+    "the model-based one has the higher final return (beats) in more pairs than the lower, and "
+    "fewer training violations in more pairs than more; partly reproduced when one of the two "
+    "holds; contradicted when the model-free ones win more pairs on both; not reproduced "
+    "otherwise.",
+    f"§6.1 (progress, quadrotor and quadruped): a model-free method makes meaningful progress "
+    f"when its return gain is at least {LEARNS_SHARE:g}x AutoSafe's (E.3's rule); reproduced "
+    f"when fewer than half of the published model-free methods do.",
+    "§6.1 (Residual): on cart-pole reproduced when AutoSafe does not beat the Residual's final "
+    "return; on glucose and the quadruped reproduced when AutoSafe beats it, contradicted when "
+    "the Residual beats AutoSafe.",
     f"E.1: Simplex's critic diverges when its final critic loss (mean over seeds) exceeds "
     f"{DIVERGENCE_RATIO:g}x both its own minimum over training and AutoSafe's final critic loss.",
     "E.2: on the quadrotor reproduced when learned T beats the schedule (contradicted when the "
@@ -678,6 +690,12 @@ PAPER = {
     "fig4-warmup": "§6.1: on the quadruped AutoSafe occasionally violates early in training, "
     "while the replay buffer holds little data; a short warm-up before training mitigates it "
     "(the paper gives no length).",
+    "s61": "§6.1: the model-based methods (AutoSafe, Simplex, AdaLam and the Residual, which "
+    "use the safe controller) generally beat the model-free ones (SAC, Lyapunov shaping and "
+    "SAC-Lagrangian) in both return and safety, and the model-free ones rarely make meaningful "
+    "progress within the budget on high-frequency, unstable systems. The Residual is effective on "
+    "cart-pole and glucose, but its prior's bias degrades its return on glucose, and on the "
+    "quadruped its disagreement with the learning objective hinders learning.",
     "fig5": "§6.2, Figure 5: shifting cart-pole's goal away from the safe controller's "
     "equilibrium raises the learned T, and with it lam(s) inside the envelope drops (shown as "
     "x-theta slices): the agent leans less on a safe controller that serves the task badly.",
@@ -916,6 +934,214 @@ def figure4_section(results: Path, task: str) -> Section:
         figures=[curves_figure(label, runs)],
         tables=[outcome_table(f"{label}: the paper's seven methods", runs)],
         missing=missing,
+    )
+
+
+# --- §6.1: the two families of baselines, and the Residual ----------------------------------------
+
+MODEL_BASED = ("autosafe", "simplex", "adalam", "residual")  # they use the verified controller
+MODEL_FREE = ("sac", "lyapunov", "lagrangian")
+HIGH_DIMENSIONAL = ("quadrotor", "quadruped")
+RESIDUAL_CLAIMS = {
+    "cartpole": "the Residual is effective: its final return ties or beats AutoSafe's.",
+    "glucose": "the safe controller's bias degrades the Residual: AutoSafe beats its return.",
+    "quadruped": "the two policies' disagreement hinders the Residual: AutoSafe beats its return.",
+}
+
+
+class Tally(NamedTuple):
+    """Over every (model-based, model-free) pair of runs: the pairs in which the model-based
+    method has the higher / lower final return (``beats``; a tie counts in neither) and fewer /
+    more training violations."""
+
+    pairs: int
+    return_wins: int
+    return_losses: int
+    safety_wins: int
+    safety_losses: int
+
+
+def family_tally(runs: dict[str, Run]) -> Tally:
+    """``Tally`` of Figure 4's ``runs`` (method -> Run) by ``MODEL_BASED`` and ``MODEL_FREE``."""
+    pairs = [(runs[b], runs[f]) for b in MODEL_BASED if b in runs for f in MODEL_FREE if f in runs]
+
+    def count(test) -> int:
+        return sum(bool(test(b, f)) for b, f in pairs)
+
+    def violations(run: Run) -> int:
+        return sum(violation_counts(run))
+
+    return Tally(
+        len(pairs),
+        count(lambda b, f: beats(final(b), final(f))),
+        count(lambda b, f: beats(final(f), final(b))),
+        count(lambda b, f: violations(b) < violations(f)),
+        count(lambda b, f: violations(b) > violations(f)),
+    )
+
+
+def family_check(task: str, runs: dict[str, Run]) -> Check:
+    """§6.1: the model-based methods win more (model-based, model-free) pairs than they lose,
+    on final return and on training violations."""
+    label = TASK_LABELS[task]
+    claim = f"{label}: the model-based methods beat the model-free ones in return and in safety."
+    tally = family_tally(runs)
+    if not tally.pairs:
+        lacking = "model-free" if any(m in runs for m in MODEL_BASED) else "model-based"
+        return missing_check(claim, f"no {lacking} run on {label}")
+    higher = tally.return_wins > tally.return_losses
+    safer = tally.safety_wins > tally.safety_losses
+    worse = tally.return_losses > tally.return_wins and tally.safety_losses > tally.safety_wins
+    verdict = "reproduced" if higher and safer else "partly reproduced"
+    if not (higher or safer):
+        verdict = "contradicted" if worse else "not reproduced"
+    names = [
+        ", ".join(method_name(m) for m in group if m in runs) for group in (MODEL_BASED, MODEL_FREE)
+    ]
+    reason = (
+        f"Over the {tally.pairs} pairs of {names[0]} against {names[1]}, the model-based method "
+        f"has the higher final return in {tally.return_wins} and the lower in "
+        f"{tally.return_losses} (the others tie), and fewer training violations in "
+        f"{tally.safety_wins}, more in {tally.safety_losses}."
+    )
+    return Check(claim, verdict, reason)
+
+
+def progress_check(task: str, runs: dict[str, Run]) -> Check:
+    """§6.1 on the quadrotor and quadruped: fewer than half the model-free methods make
+    meaningful progress (a return gain of at least ``LEARNS_SHARE`` of AutoSafe's, as E.3's)."""
+    label = TASK_LABELS[task]
+    claim = f"{label}: the model-free methods rarely make meaningful progress within the budget."
+    free = [runs[m] for m in MODEL_FREE if m in runs]
+    if "autosafe" not in runs or not free:
+        return missing_check(claim, f"no {'AutoSafe' if free else 'model-free'} run on {label}")
+    yardstick = gain(runs["autosafe"])
+    progressing = [r for r in free if gain(r) >= LEARNS_SHARE * yardstick]
+    verdict = "reproduced" if 2 * len(progressing) < len(free) else "not reproduced"
+    places = decimals([yardstick, *map(gain, free)])
+    gains = ", ".join(
+        f"{method_name(r.method)} {number(gain(r), places)} ({gain(r) / yardstick:.2f}x)"
+        for r in free
+    )
+    reason = (
+        f"Return gains (final minus first evaluation): {gains}, against AutoSafe's "
+        f"{number(yardstick, places)}. Model-free methods published with a gain of at least "
+        f"{LEARNS_SHARE:g}x AutoSafe's: {len(progressing)} of {len(free)}."
+    )
+    return Check(claim, verdict, reason)
+
+
+def residual_check(task: str, runs: dict[str, Run]) -> Check:
+    """§6.1's remark on the Residual for ``task`` (``RESIDUAL_CLAIMS``), against AutoSafe."""
+    label = TASK_LABELS[task]
+    claim = f"{label}: {RESIDUAL_CLAIMS[task]}"
+    if "residual" not in runs or "autosafe" not in runs:
+        absent = "Residual" if "residual" not in runs else "AutoSafe"
+        return missing_check(claim, f"no {absent} run on {label}")
+    auto, residual = final(runs["autosafe"]), final(runs["residual"])
+    if task == "cartpole":  # "effective": no worse than AutoSafe
+        verdict = "not reproduced" if beats(auto, residual) else "reproduced"
+    else:
+        verdict = "reproduced" if beats(auto, residual) else "not reproduced"
+        verdict = "contradicted" if beats(residual, auto) else verdict
+    places = decimals([auto.mean, residual.mean])
+    counts = [sum(violation_counts(runs[m])) for m in ("residual", "autosafe")]
+    reason = (
+        f"Residual {return_text(residual, places)} against AutoSafe {return_text(auto, places)} "
+        f"(tie tolerance {number(tolerance(auto, residual), places)}); training violations "
+        f"{counts[0]} against {counts[1]}."
+    )
+    return Check(claim, verdict, reason)
+
+
+def family_table(by_task: dict[str, dict[str, Run]]) -> Table:
+    """Per task and Figure 4 method: its family, final return, return gain (and its share of
+    AutoSafe's) and training violations."""
+    rows = []
+    for task, runs in by_task.items():
+        places = decimals([final(r).mean for r in runs.values()])
+        shares = task in HIGH_DIMENSIONAL and "autosafe" in runs  # the progress check's
+        yardstick = gain(runs["autosafe"]) if shares else None
+        for method, run in runs.items():
+            share = f" ({gain(run) / yardstick:.2f}x)" if yardstick else ""
+            rows.append(
+                [
+                    TASK_LABELS[task],
+                    run_label(run),
+                    "model-based" if method in MODEL_BASED else "model-free",
+                    return_text(final(run), places),
+                    number(gain(run), places) + share,
+                    violations_text(sum(violation_counts(run)), violation_counts(run)),
+                ]
+            )
+    header = [
+        "task",
+        "method",
+        "family",
+        "final eval return (mean ± s.e.)",
+        "gain: final minus first (x AutoSafe's, on the quadrotor and quadruped)",
+        "training violations: all seeds (per seed)",
+    ]
+    return Table("Figure 4's methods by family (the runs published so far)", header, rows)
+
+
+def family_figure(by_task: dict[str, dict[str, Run]]) -> Figure:
+    """One panel per task: each method's final return (mean ± s.e.) against its training
+    violations (all seeds, symmetric-log axis); model-free methods drawn hollow."""
+    fig, axes = pyplot().subplots(1, len(by_task), figsize=(4.2 * len(by_task), 3.6), squeeze=False)
+    for ax, (task, runs) in zip(axes[0], by_task.items(), strict=True):
+        for method, run in runs.items():
+            style = line_style(method, 1)
+            based = method in MODEL_BASED
+            face = style["color"] if based else "none"
+            ax.errorbar(
+                sum(violation_counts(run)),
+                final(run).mean,
+                yerr=final(run).se,
+                marker=style["marker"],
+                color=style["color"],
+                markerfacecolor=face,
+                markersize=7,
+                linestyle="none",
+                label=f"{run_label(run)} ({'model-based' if based else 'model-free'})",
+            )
+        ax.set_xscale("symlog", linthresh=1.0)
+        most = max(sum(violation_counts(r)) for r in runs.values())
+        ax.set_xlim(-0.5, max(10.0, 3.0 * most))  # 0 on every panel; no marker on the edge
+        ax.set(
+            title=TASK_LABELS[task], xlabel="training violations (all seeds)", ylabel="final return"
+        )
+        finish_axes(ax, steps_axis=False)
+    caption = (
+        "§6.1: final evaluation return against training violations per method; filled markers "
+        "model-based, hollow model-free."
+    )
+    return Figure(encode(fig), caption)
+
+
+def families_section(results: Path) -> Section:
+    """§6.1's comparison of the model-based and model-free baselines on every task, its
+    remark on the model-free methods' progress on the high-dimensional tasks, and its
+    remarks on the Residual."""
+    by_task = {task: plain_runs(load_task(results, task), FIGURE4_METHODS) for task in TASKS}
+    checks = [family_check(task, runs) for task, runs in by_task.items()]
+    checks += [progress_check(task, by_task[task]) for task in HIGH_DIMENSIONAL]
+    checks += [residual_check(task, by_task[task]) for task in RESIDUAL_CLAIMS]
+    shown = {task: runs for task, runs in by_task.items() if runs}
+    notes = [
+        f"{TASK_LABELS[task]}: {', '.join(map(method_name, absent))} not published yet; the "
+        "checks above count the methods that are."
+        for task, runs in shown.items()
+        if (absent := [m for m in FIGURE4_METHODS if m not in runs])
+    ]
+    return Section(
+        "s61",
+        "§6.1: model-based against model-free baselines, and the Residual",
+        PAPER["s61"],
+        checks,
+        figures=[family_figure(shown)] if shown else [],
+        tables=[family_table(shown)] if shown else [],
+        notes=notes,
     )
 
 
@@ -2123,6 +2349,7 @@ def build_sections(results: Path, envelopes: Path) -> list[Section]:
     """Every figure and claim of §6 and Appendix E, in the paper's order."""
     return [
         *(figure4_section(results, task) for task in TASKS),
+        families_section(results),
         figure5_section(results, envelopes),
         figure6_section(results),
         s62_section(results),

@@ -20,6 +20,7 @@ SECTIONS = (
     "fig4-glucose",
     "fig4-quadrotor",
     "fig4-quadruped",
+    "s61",
     "fig5",
     "fig6",
     "s62",
@@ -400,3 +401,47 @@ def test_cbf_reach_finds_cartpoles_unmovable_rows_and_its_force_range():
     assert action_box(rows, np.array([1.0, 2.0, 3.0, 4.0])) is None  # a scaled row
     low, high = action_box(rows[:2, :1], np.array([1.0, 2.0]))
     assert (low.tolist(), high.tolist()) == ([-2.0], [1.0])
+
+
+def family_fixture(root: Path, sac_wins: bool) -> dict[str, str]:
+    """Cart-pole (``fixture_results``) with SAC and the Residual beside AutoSafe and Simplex,
+    glucose with AutoSafe and the Residual, the quadrotor with AutoSafe and a SAC that barely
+    progresses; the checks of ``families_section`` by claim -> verdict. ``sac_wins``: SAC ends
+    above every cart-pole method with no violation, and AutoSafe violates."""
+    from experiments.report import families_section
+
+    fixture_results(root, simplex_wins=sac_wins)
+    sac = [[50, 500, 600], [60, 510, 610]] if sac_wins else [[50, 200, 250], [60, 210, 260]]
+    sac_violations = [[0, 0, 0]] * 2 if sac_wins else [[5, 9, 9], [4, 8, 8]]
+    write_run(root, "cartpole", "sac", eval_return=sac, train_violations=sac_violations)
+    residual = [[50, 300, 402], [60, 310, 404]]
+    write_run(
+        root, "cartpole", "residual", eval_return=residual, train_violations=[[1] * 3, [0] * 3]
+    )
+    for name, returns in (("autosafe", [-40, -20, -10]), ("residual", [-40, -30, -30])):
+        write_run(root, "glucose", name, eval_return=[returns] * 2, train_violations=[[0] * 3] * 2)
+    quadrotor = {"autosafe": [100, 500, 900], "sac": [10, 20, 30]}
+    for name, returns in quadrotor.items():
+        write_run(
+            root, "quadrotor", name, eval_return=[returns] * 2, train_violations=[[0] * 3] * 2
+        )
+    return {c.claim: c.verdict for c in families_section(root).checks}
+
+
+def test_the_families_progress_and_residual_remarks_follow_the_data(tmp_path):
+    """§6.1: the (model-based, model-free) pairs decide the families' verdict both ways, SAC's
+    gain against AutoSafe's the progress remark, the Residual's return against AutoSafe's its
+    remarks; a task without one of the families says so."""
+    verdicts = family_fixture(tmp_path / "a", sac_wins=False)
+    family = "the model-based methods beat the model-free ones in return and in safety."
+    assert verdicts[f"cart-pole: {family}"] == "reproduced"  # 3 of 3 pairs, both ways
+    assert verdicts[f"glucose: {family}"] == "missing"  # no model-free run
+    assert verdicts[f"quadrotor: {family}"] == "partly reproduced"  # returns: a win; safety: tie
+    progress = "the model-free methods rarely make meaningful progress within the budget."
+    assert verdicts[f"quadrotor: {progress}"] == "reproduced"  # SAC gains 20 of AutoSafe's 800
+    assert verdicts[f"quadruped: {progress}"] == "missing"
+    residual = {k.split(":")[0]: v for k, v in verdicts.items() if "Residual" in k}
+    assert residual == {"cart-pole": "reproduced", "glucose": "reproduced", "quadruped": "missing"}
+    flipped = family_fixture(tmp_path / "b", sac_wins=True)
+    assert flipped[f"cart-pole: {family}"] == "contradicted"  # SAC wins every return and ties or
+    # wins on safety: AutoSafe's 2 violations and the Residual's 1 against none
