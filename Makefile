@@ -27,15 +27,17 @@ $(STAMP): pyproject.toml
 	$(PY) -m pip install -q --no-deps jax2onnx==0.17.1
 	touch $(STAMP)
 
-# Two workers, one per core; a test file stays on one worker so its module fixtures compile once.
+# Two workers, one per core; a test file stays on one worker so its module fixtures compile once,
+# and the files go out longest first (tests/conftest.py, LONGEST_FIRST).
 test: $(STAMP)
-	$(PY) -m pytest tests -n 2 --dist loadfile --durations=30
+	$(PY) -m pytest tests -n 2 --dist loadfile --no-loadscope-reorder --durations=30
 
 # The tests marked slow, which make test skips: the quadruped under Brax's trainers and in ONNX,
 # the end-to-end runs of make bench's and make bench-gpu's sections and of make deploy-demo,
-# the killed cluster driver, SIGINT's stop, and the scheduled variants' training (tests/conftest.py).
+# the killed cluster driver, SIGINT's stop, the scheduled variants' training, the paper-size
+# sweep pinned to one core, and Brax's SAC on cart-pole (tests/conftest.py).
 test-slow: $(STAMP)
-	$(PY) -m pytest tests -n 2 --dist loadfile -m slow
+	$(PY) -m pytest tests -n 2 --dist loadfile --no-loadscope-reorder -m slow
 
 lint: $(STAMP)
 	$(VENV)/bin/ruff check .

@@ -32,8 +32,46 @@ def pytest_configure(config):
     )
 
 
+# The test files that take longest, longest first (their summed durations in one make test run
+# on a 2-core AVX2 EPYC, 2026-12-25: 390 s down to 30 s). make test hands whole files to its two
+# workers in collection order (--no-loadscope-reorder), so these go first and the short files
+# fill in at the end: both workers then finish together, instead of one running a long file
+# alone while the other waits (pytest-xdist's own order puts files with few tests last).
+LONGEST_FIRST = (
+    "test_train.py",
+    "test_env_quadruped.py",
+    "test_cluster.py",
+    "test_methods.py",
+    "test_faults.py",
+    "test_grid.py",
+    "test_deploy.py",
+    "test_inference.py",
+    "test_continual.py",
+    "test_brax_api.py",
+    "test_adding_a_task.py",
+    "test_report.py",
+    "test_cbf_numpy.py",
+    "test_gpu_path.py",
+    "test_envs_common.py",
+    "test_randomise.py",
+    "test_precision.py",
+    "test_notebook.py",
+    "test_bench.py",
+    "test_policy.py",
+)
+
+
+def longest_first(items: list) -> None:
+    """Reorder ``items`` in place by ``LONGEST_FIRST`` (the other files after them, in their
+    own order), keeping each file's tests in their order."""
+    rank = {name: i for i, name in enumerate(LONGEST_FIRST)}
+    items.sort(key=lambda item: rank.get(item.path.name, len(rank)))
+
+
 def pytest_collection_modifyitems(config, items):
-    """Skip the ``slow`` tests unless the ``-m`` expression names them or AUTOSAFE_SLOW is set."""
+    """Order the files ``longest_first``; skip the ``slow`` tests unless the ``-m`` expression
+    names them or AUTOSAFE_SLOW is set."""
+    longest_first(items)
     if "slow" in (config.getoption("-m") or "") or os.environ.get("AUTOSAFE_SLOW"):
         return
     skip = pytest.mark.skip(reason="slow: run with `-m slow` or AUTOSAFE_SLOW=1")

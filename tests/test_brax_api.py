@@ -142,11 +142,12 @@ def ppo_run(env: envs_mjx.SafeEnv) -> dict:
     return metrics
 
 
-# Every task already goes through Brax's wrappers above; here each trainer runs on cart-pole
-# and each ODE task under one trainer, which covers every task and every trainer's path without
-# compiling all six pairs (the quadruped, slow, runs under both).
+# Every task already goes through Brax's wrappers above; here each ODE task runs under one
+# trainer and each trainer on one of them (PPO on cart-pole and glucose, SAC on the quadrotor),
+# which covers every task and every trainer's path without compiling all six pairs (SAC on
+# cart-pole and the quadruped under both are slow).
 PAIRS = [
-    ("cartpole", sac_run),
+    pytest.param("cartpole", sac_run, marks=SLOW),
     ("cartpole", ppo_run),
     ("glucose", ppo_run),
     ("quadrotor", sac_run),

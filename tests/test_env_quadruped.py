@@ -31,6 +31,12 @@ def env() -> Quadruped:
     return make("quadruped")
 
 
+# The long rollouts compile far longer than they run: LLVM's lighter optimisation compiles the
+# program about a fifth faster (62 s to 50 s, measured beside other work) for a run about a second
+# longer; their claims are tolerances, not bits.
+ONE_ROLLOUT = {"xla_backend_optimization_level": 1}
+
+
 def _rollout_fn(env: Quadruped, length: int):
     def one(params, rng, e0, gain, offset):
         # Rollouts longer than an episode: no truncation, which would hold the state.
@@ -46,7 +52,7 @@ def _rollout_fn(env: Quadruped, length: int):
         _, out = jax.lax.scan(body, state, None, length=length)
         return out
 
-    return jax.jit(jax.vmap(one, in_axes=(None, 0, 0, None, None)))
+    return jax.jit(jax.vmap(one, in_axes=(None, 0, 0, None, None)), compiler_options=ONE_ROLLOUT)
 
 
 @pytest.fixture(scope="module")

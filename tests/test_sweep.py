@@ -298,6 +298,9 @@ def test_pinning_holds_for_the_threads_a_process_had_before_and_starts_after():
     assert result.stdout.split() == ["True", "True"], result.stderr
 
 
+# Slow: two paper-size sweeps in processes of their own (about 70 s); that pinning holds for
+# every thread of a process is checked above.
+@pytest.mark.slow
 def test_a_sweep_pinned_to_one_core_repeats_the_numbers_of_one_on_all(tmp_path):
     """Paper sizes, so XLA's products are big enough to be split over threads: the pinned
     process has one core for its thread pool, the other all of them."""
