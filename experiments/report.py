@@ -272,6 +272,11 @@ def violation_counts(run: Run) -> list[int]:
     return [int(v) for v in run.curves["train_violations"][:, -1]]
 
 
+def total_violations(run: Run) -> int:
+    """``violation_counts`` summed over the seeds."""
+    return sum(violation_counts(run))
+
+
 def tolerance(a: Stat, b: Stat) -> float:
     """How far two means may differ and still tie: ``TIE_SE`` combined standard errors."""
     return TIE_SE * math.hypot(a.se, b.se)
@@ -762,9 +767,9 @@ def autosafe_best_check(runs: dict[str, Run]) -> Check:
     """Figure 4's claim: no baseline beats AutoSafe's final return or has fewer violations."""
     claim = FIGURE4_CLAIM
     auto, others = runs["autosafe"], {n: r for n, r in runs.items() if n != "autosafe"}
-    auto_return, auto_violations = final(auto), sum(violation_counts(auto))
+    auto_return, auto_violations = final(auto), total_violations(auto)
     higher = [n for n, r in others.items() if beats(final(r), auto_return)]
-    fewer = [n for n, r in others.items() if sum(violation_counts(r)) < auto_violations]
+    fewer = [n for n, r in others.items() if total_violations(r) < auto_violations]
     if not higher and not fewer:
         verdict = "reproduced"
     elif set(higher) & set(fewer):
@@ -968,15 +973,12 @@ def family_tally(runs: dict[str, Run]) -> Tally:
     def count(test) -> int:
         return sum(bool(test(b, f)) for b, f in pairs)
 
-    def violations(run: Run) -> int:
-        return sum(violation_counts(run))
-
     return Tally(
         len(pairs),
         count(lambda b, f: beats(final(b), final(f))),
         count(lambda b, f: beats(final(f), final(b))),
-        count(lambda b, f: violations(b) < violations(f)),
-        count(lambda b, f: violations(b) > violations(f)),
+        count(lambda b, f: total_violations(b) < total_violations(f)),
+        count(lambda b, f: total_violations(b) > total_violations(f)),
     )
 
 
@@ -1045,7 +1047,7 @@ def residual_check(task: str, runs: dict[str, Run]) -> Check:
         verdict = "reproduced" if beats(auto, residual) else "not reproduced"
         verdict = "contradicted" if beats(residual, auto) else verdict
     places = decimals([auto.mean, residual.mean])
-    counts = [sum(violation_counts(runs[m])) for m in ("residual", "autosafe")]
+    counts = [total_violations(runs[m]) for m in ("residual", "autosafe")]
     reason = (
         f"Residual {return_text(residual, places)} against AutoSafe {return_text(auto, places)} "
         f"(tie tolerance {number(tolerance(auto, residual), places)}); training violations "
@@ -1071,7 +1073,7 @@ def family_table(by_task: dict[str, dict[str, Run]]) -> Table:
                     "model-based" if method in MODEL_BASED else "model-free",
                     return_text(final(run), places),
                     number(gain(run), places) + share,
-                    violations_text(sum(violation_counts(run)), violation_counts(run)),
+                    violations_text(total_violations(run), violation_counts(run)),
                 ]
             )
     header = [
@@ -1095,7 +1097,7 @@ def family_figure(by_task: dict[str, dict[str, Run]]) -> Figure:
             based = method in MODEL_BASED
             face = style["color"] if based else "none"
             ax.errorbar(
-                sum(violation_counts(run)),
+                total_violations(run),
                 final(run).mean,
                 yerr=final(run).se,
                 marker=style["marker"],
@@ -1106,7 +1108,7 @@ def family_figure(by_task: dict[str, dict[str, Run]]) -> Figure:
                 label=f"{run_label(run)} ({'model-based' if based else 'model-free'})",
             )
         ax.set_xscale("symlog", linthresh=1.0)
-        most = max(sum(violation_counts(r)) for r in runs.values())
+        most = max(total_violations(r) for r in runs.values())
         ax.set_xlim(-0.5, max(10.0, 3.0 * most))  # 0 on every panel; no marker on the edge
         ax.set(
             title=TASK_LABELS[task], xlabel="training violations (all seeds)", ylabel="final return"
@@ -1713,7 +1715,7 @@ def cbf_checks(task: str, runs: dict[str, Run]) -> list[Check]:
     )
     checks = []
     if "sac" in runs:
-        mine, sac = sum(violation_counts(cbf)), sum(violation_counts(runs["sac"]))
+        mine, sac = total_violations(cbf), total_violations(runs["sac"])
         verdict = "reproduced" if mine < sac else "contradicted" if mine > sac else "not reproduced"
         checks.append(Check(claims[0], verdict, f"CBF {mine} against SAC {sac} (all seeds)."))
     else:
